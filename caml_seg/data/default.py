@@ -1,0 +1,42 @@
+"""The embedded default dataset: a small synthetic indoor world generated on first use.
+
+``caml-seg train`` with no ``--data`` trains on it. It is cached under ``$CAML_SEG_DATA``, else
+under ``datasets/`` when running from a checkout, else in the user's cache folder, and reused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+#: What the default dataset is. Changing it changes the folder name, so old caches are not reused.
+DEFAULT_SETTINGS = {"world": "indoor", "frames": 60, "sequences": 5, "size": 128, "seed": 0}
+DEFAULT_NAME = "default-indoor-v1"
+
+
+def data_home() -> Path:
+    """Where datasets go when the user does not say: $CAML_SEG_DATA, datasets/ in a checkout, cache."""
+    env = os.environ.get("CAML_SEG_DATA")
+    if env:
+        return Path(env)
+    checkout = Path(__file__).resolve().parents[2]
+    if (checkout / "pyproject.toml").exists() and (checkout / "datasets" / "README.md").exists():
+        return checkout / "datasets"
+    cache = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(cache) / "caml-seg"
+
+
+def ensure_default_dataset(progress: bool = True) -> Path:
+    """Path of the default dataset, generating (or finishing) it first if needed."""
+    out = data_home() / DEFAULT_NAME
+    marker = out / ".complete"
+    if marker.exists() and json.loads(marker.read_text()) == DEFAULT_SETTINGS:
+        return out
+    import sim_worlds
+
+    if progress:
+        print(f"generating the default dataset in {out} (first use only)", flush=True)
+    sim_worlds.generate(out, workers=min(2, os.cpu_count() or 1), progress=progress, **DEFAULT_SETTINGS)
+    marker.write_text(json.dumps(DEFAULT_SETTINGS))
+    return out

@@ -1,0 +1,178 @@
+"""PyTorch view of a caml-seg dataset: per-role, per-modality tensors with presence masks.
+
+A sample is::
+
+    {"inputs":  {"ground": {"rgb": (3,S,S) float32, "depth": (1,S,S) float32}, "aerial": {...}},
+     "present": {"ground": {"rgb": bool (), "depth": bool ()}, "aerial": {...}},
+     "label":   (S,S) int64, 255 = ignore  (the ego robot's label),
+     "meta":    {"sequence": str, "index": int}}
+
+Keys are roles (``ground``, ``aerial``), never the dataset's own agent names, so one model serves
+synthetic data (``ground``/``drone``) and CoPeD (``wanda``/``race1``) alike. Inputs that are
+absent at a frame (a robot dropped a frame, a sensor is missing) are zeros with ``present`` False,
+so batches always have the same structure and models read the masks.
+
+Normalisation: RGB is scaled to [0, 1] and standardised with the ImageNet mean and std (what a
+torchvision ResNet-18 expects). Depth stays in metres with 0 meaning invalid; models normalise it.
+Resizing to the square side ``size``: RGB with area (down) or bilinear (up) interpolation, depth
+and labels with nearest neighbour so that no depth or class is invented at edges.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from caml_seg.data.format import IGNORE_INDEX, MODALITIES, ROLES, DatasetReader, mm_to_depth
+from caml_seg.errors import UsageError
+
+RGB_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+RGB_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+
+def normalize_rgb(rgb: np.ndarray) -> np.ndarray:
+    """uint8 (H, W, 3) → float32 (3, H, W), ImageNet-standardised."""
+    x = (rgb.astype(np.float32) / 255.0 - RGB_MEAN) / RGB_STD
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def denormalize_rgb(x: torch.Tensor | np.ndarray) -> np.ndarray:
+    """Inverse of :func:`normalize_rgb`: (3, H, W) float → uint8 (H, W, 3)."""
+    arr = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    img = arr.transpose(1, 2, 0) * RGB_STD + RGB_MEAN
+    return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+
+
+def resize(img: np.ndarray, size: int, kind: str) -> np.ndarray:
+    h, w = img.shape[:2]
+    if (h, w) == (size, size):
+        return img
+    if kind == "rgb":
+        interp = cv2.INTER_AREA if size < min(h, w) else cv2.INTER_LINEAR
+    else:
+        interp = cv2.INTER_NEAREST
+    return cv2.resize(img, (size, size), interpolation=interp)
+
+
+def resolve_roles(reader: DatasetReader, names_or_roles: Sequence[str]) -> list[str]:
+    """Map agent names or roles (``--agents``) to roles, checking they exist in the dataset."""
+    roles = []
+    for n in names_or_roles:
+        try:
+            roles.append(reader.info.agent(n).role)
+        except KeyError:
+            known = [f"{a.name} ({a.role})" for a in reader.info.agents]
+            raise UsageError(f"no agent or role {n!r} in {reader.root}; it has {', '.join(known)}") from None
+    return roles
+
+
+class SegmentationDataset(Dataset):
+    """Frames of one or more sequences as model-ready samples (see module docstring)."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        sequences: Sequence[str] | None = None,
+        size: int = 96,
+        roles: Sequence[str] = ROLES,
+        modalities: Sequence[str] = MODALITIES,
+        labeled_only: bool = True,
+        clean: bool = False,
+    ):
+        self.reader = DatasetReader(root)
+        self.root = self.reader.root
+        info = self.reader.info
+        self.size = int(size)
+        self.roles = tuple(roles)
+        self.modalities = tuple(modalities)
+        self.clean = clean
+        for m in self.modalities:
+            if m not in MODALITIES:
+                raise UsageError(f"unknown modality {m!r}; known: {', '.join(MODALITIES)}")
+        self.agent_of_role = {}
+        for role in self.roles:
+            try:
+                self.agent_of_role[role] = info.agent(role).name
+            except KeyError:
+                self.agent_of_role[role] = None  # the dataset has no such robot: always absent
+        self.ego = info.ego
+        seqs = list(sequences) if sequences is not None else info.sequences
+        unknown = [s for s in seqs if s not in info.sequences]
+        if unknown:
+            raise UsageError(f"sequences {unknown} are not in {self.root} (it has {info.sequences})")
+        self.sequences = seqs
+        self.items: list[tuple[str, dict]] = []
+        for seq in seqs:
+            for frame in self.reader.frames(seq):
+                ego = frame["agents"].get(self.ego)
+                if labeled_only and (
+                    ego is None or not self.reader.path(seq, self.ego, "label", ego["file"]).exists()
+                ):
+                    continue
+                self.items.append((seq, frame))
+        cv2.setNumThreads(1)  # DataLoader workers parallelise; cv2's own threads would oversubscribe
+
+    @property
+    def classes(self) -> list[dict]:
+        return self.reader.info.classes
+
+    @property
+    def num_classes(self) -> int:
+        return self.reader.info.num_classes
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict:
+        seq, frame = self.items[i]
+        s = self.size
+        inputs: dict[str, dict[str, torch.Tensor]] = {}
+        present: dict[str, dict[str, torch.Tensor]] = {}
+        for role in self.roles:
+            agent = self.agent_of_role[role]
+            inputs[role], present[role] = {}, {}
+            for m in self.modalities:
+                img = None if agent is None else self.reader.load(seq, frame, agent, m, clean=self.clean)
+                if m == "rgb":
+                    x = np.zeros((3, s, s), np.float32) if img is None else normalize_rgb(resize(img, s, "rgb"))
+                else:
+                    x = np.zeros((1, s, s), np.float32) if img is None else mm_to_depth(resize(img, s, "depth"))[None]
+                inputs[role][m] = torch.from_numpy(x)
+                present[role][m] = torch.tensor(img is not None)
+        label = self.reader.load(seq, frame, self.ego, "label")
+        if label is None:
+            label = np.full((s, s), IGNORE_INDEX, np.uint8)
+        label = torch.from_numpy(resize(label, s, "label").astype(np.int64))
+        return {
+            "inputs": inputs,
+            "present": present,
+            "label": label,
+            "meta": {"sequence": seq, "index": int(frame["index"])},
+        }
+
+
+def collate(samples: Sequence[dict]) -> dict:
+    """Stack samples into a batch of the same structure (tensors gain a leading batch axis)."""
+    if not samples:
+        raise ValueError("cannot collate an empty list of samples")
+    first = samples[0]
+    return {
+        "inputs": {
+            r: {m: torch.stack([s["inputs"][r][m] for s in samples]) for m in first["inputs"][r]}
+            for r in first["inputs"]
+        },
+        "present": {
+            r: {m: torch.stack([s["present"][r][m] for s in samples]) for m in first["present"][r]}
+            for r in first["present"]
+        },
+        "label": torch.stack([s["label"] for s in samples]),
+        "meta": {
+            "sequence": [s["meta"]["sequence"] for s in samples],
+            "index": torch.tensor([s["meta"]["index"] for s in samples]),
+        },
+    }

@@ -1,0 +1,146 @@
+"""Dataset format: write → read back bit-exact, resume after a crash, batches with absences."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from caml_seg.data import DatasetReader, DatasetWriter, depth_to_mm
+from caml_seg.data.torch_dataset import RGB_MEAN, RGB_STD, SegmentationDataset, collate
+from caml_seg.errors import DataError
+
+CLASSES = [{"id": 0, "name": "floor", "color": [128, 64, 128]},
+           {"id": 1, "name": "wall", "color": [70, 70, 70]},
+           {"id": 2, "name": "box", "color": [250, 170, 30]}]
+AGENTS = [{"name": "ground", "role": "ground", "modalities": ["rgb", "depth"]},
+          {"name": "drone", "role": "aerial", "modalities": ["rgb", "depth"]}]
+K = [[50.0, 0, 15.5], [0, 50.0, 11.5], [0, 0, 1]]
+
+
+def pose(x: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+def make_images(rng, h=24, w=32):
+    return {
+        "rgb": rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+        "depth": rng.integers(0, 65536, (h, w), dtype=np.uint16),
+        "label": rng.choice(np.array([0, 1, 2, 255], np.uint8), (h, w)),
+    }
+
+
+def new_writer(root, sequences=("seq_000",)):
+    return DatasetWriter(root, name="t", source="synthetic", classes=CLASSES, agents=AGENTS,
+                         ego="ground", sequences=list(sequences), meta={"seed": 1})
+
+
+def test_depth_to_mm_rounds_and_invalidates():
+    d = np.array([0.0, 1.0004, 1.0006, 2.5, -1.0, np.nan, np.inf, 70.0, 65.535])
+    assert depth_to_mm(d).tolist() == [0, 1000, 1001, 2500, 0, 0, 0, 0, 65535]
+    assert depth_to_mm(d).dtype == np.uint16
+
+
+def test_round_trip_is_bit_exact(tmp_path):
+    rng = np.random.default_rng(0)
+    w = new_writer(tmp_path)
+    written = []
+    for i in range(3):
+        g, d = make_images(rng), make_images(rng, 20, 20)
+        w.write_frame("seq_000", i, i * 0.1, {
+            "ground": {"stamp": i * 0.1, "K": K, "T_world_cam": pose(i), **g},
+            "drone": {"stamp": i * 0.1 + 0.012, "K": K, "T_world_cam": pose(-i), "rgb": d["rgb"], "depth": d["depth"]},
+        })
+        written.append((g, d))
+    r = DatasetReader(tmp_path)
+    frames = r.frames("seq_000")
+    assert [f["index"] for f in frames] == [0, 1, 2]
+    for f, (g, d) in zip(frames, written):
+        for kind in ("rgb", "depth", "label"):
+            got = r.load("seq_000", f, "ground", kind)
+            assert got.dtype == g[kind].dtype and np.array_equal(got, g[kind])
+        assert np.array_equal(r.load("seq_000", f, "drone", "depth"), d["depth"])
+        assert r.load("seq_000", f, "drone", "label") is None  # unlabeled agent
+        assert f["agents"]["drone"]["stamp"] == pytest.approx(f["index"] * 0.1 + 0.012, abs=0)
+        assert np.array_equal(np.array(f["agents"]["ground"]["T_world_cam"]), pose(f["index"]))
+    info = json.loads((tmp_path / "dataset.json").read_text())
+    assert info["format"] == "caml-seg-dataset" and info["classes"] == CLASSES
+
+
+def test_resume_skips_complete_frames_and_drops_a_torn_line(tmp_path):
+    rng = np.random.default_rng(1)
+    w = new_writer(tmp_path)
+    for i in range(2):
+        w.write_frame("seq_000", i, float(i), {"ground": {"stamp": float(i), "K": K, "T_world_cam": pose(i), **make_images(rng)}})
+    frames = tmp_path / "seq_000" / "frames.jsonl"
+    with open(frames, "ab") as f:  # a kill in the middle of appending frame 2's line
+        f.write(b'{"index":2,"time":2.0,"ag')
+    (tmp_path / "seq_000" / "ground" / "rgb" / ".000002.png.tmp123").write_bytes(b"partial")
+    w2 = new_writer(tmp_path)
+    assert w2.done_indices("seq_000") == {0, 1}
+    assert not list((tmp_path / "seq_000").rglob(".*.tmp*"))
+    assert w2.write_frame("seq_000", 1, 1.0, {"ground": {"stamp": 1.0, "K": K, "T_world_cam": pose(1), **make_images(rng)}}) is False
+    w2.write_frame("seq_000", 2, 2.0, {"ground": {"stamp": 2.0, "K": K, "T_world_cam": pose(2), **make_images(rng)}})
+    lines = frames.read_text().splitlines()
+    assert [json.loads(x)["index"] for x in lines] == [0, 1, 2]
+
+
+def test_reopening_with_other_settings_is_refused(tmp_path):
+    new_writer(tmp_path)
+    with pytest.raises(DataError, match="dataset.json.*different settings.*sequences"):
+        new_writer(tmp_path, sequences=("seq_000", "seq_001"))
+
+
+def test_reader_rejects_missing_key_and_accepts_unknown_keys(tmp_path):
+    new_writer(tmp_path)
+    info = json.loads((tmp_path / "dataset.json").read_text())
+    info["future_field"] = {"anything": 1}
+    (tmp_path / "dataset.json").write_text(json.dumps(info))
+    (tmp_path / "seq_000").mkdir()
+    line = {"index": 0, "time": 0.0, "extra": 1, "agents": {"ground": {"stamp": 0.0, "file": "000000", "K": K,
+            "T_world_cam": pose(0).tolist(), "exposure": 3}}}
+    (tmp_path / "seq_000" / "frames.jsonl").write_text(json.dumps(line) + "\n")
+    assert DatasetReader(tmp_path).frames("seq_000")[0]["extra"] == 1
+    del info["ego"]
+    (tmp_path / "dataset.json").write_text(json.dumps(info))
+    with pytest.raises(DataError, match=r"dataset\.json: missing required key 'ego'"):
+        DatasetReader(tmp_path)
+
+
+def test_torch_dataset_masks_absent_agent_and_modality(tmp_path):
+    rng = np.random.default_rng(2)
+    w = new_writer(tmp_path)
+    g0, g1, d0 = make_images(rng), make_images(rng), make_images(rng, 40, 40)
+    w.write_frame("seq_000", 0, 0.0, {"ground": {"stamp": 0.0, "K": K, "T_world_cam": pose(0), **g0},
+                                      "drone": {"stamp": 0.0, "K": K, "T_world_cam": pose(0), "rgb": d0["rgb"]}})
+    w.write_frame("seq_000", 1, 0.1, {"ground": {"stamp": 0.1, "K": K, "T_world_cam": pose(0), **g1}})
+    # frame 2: the ground robot has no label -> not a training sample
+    w.write_frame("seq_000", 2, 0.2, {"ground": {"stamp": 0.2, "K": K, "T_world_cam": pose(0), "rgb": g1["rgb"]}})
+    ds = SegmentationDataset(tmp_path, size=16)
+    assert len(ds) == 2 and ds.num_classes == 3
+    b = collate([ds[0], ds[1]])
+    assert b["inputs"]["ground"]["rgb"].shape == (2, 3, 16, 16)
+    assert b["inputs"]["aerial"]["depth"].shape == (2, 1, 16, 16)
+    assert b["present"]["ground"]["rgb"].tolist() == [True, True]
+    assert b["present"]["aerial"]["rgb"].tolist() == [True, False]   # drone dropped frame 1
+    assert b["present"]["aerial"]["depth"].tolist() == [False, False]  # drone never sent depth
+    assert torch.count_nonzero(b["inputs"]["aerial"]["depth"]) == 0
+    assert torch.count_nonzero(b["inputs"]["aerial"]["rgb"][1]) == 0
+    assert b["label"].dtype == torch.int64 and b["label"].shape == (2, 16, 16)
+    # nearest-neighbour resizing keeps only labels that exist (incl. ignore), never blends them
+    assert set(b["label"].unique().tolist()) <= {0, 1, 2, 255}
+    # depth is metres, exactly the stored millimetres / 1000 at a sampled pixel
+    ds_full = SegmentationDataset(tmp_path, size=24, roles=("ground",))
+    d = ds_full[0]["inputs"]["ground"]["depth"]
+    # 32 wide -> 24 wide nearest: column j samples floor(j * 32/24)
+    assert d[0, 5, 3].item() == pytest.approx(g0["depth"][5, 4] / 1000.0, abs=1e-6)
+    rgb = ds_full[0]["inputs"]["ground"]["rgb"]
+    assert rgb.shape == (3, 24, 24)
+    # un-normalising the mean pixel lands in [0, 1]
+    mean = (rgb.mean(dim=(1, 2)).numpy() * RGB_STD + RGB_MEAN)
+    assert np.all((mean > 0) & (mean < 1))
+    assert len(SegmentationDataset(tmp_path, size=16, labeled_only=False)) == 3
