@@ -1,0 +1,40 @@
+"""``caml-seg eval``: dataset-level mIoU of a trained model with chosen test-time inputs."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "evaluate a run or checkpoint: per-class IoU table and eval.json"
+EPILOG = """\
+--agents and --modalities choose what is present at test time (agent names or roles); the rest
+is marked absent. For example the CAML student, trained with both robots, on the ground robot
+alone:
+
+  caml-seg eval runs/caml --data datasets/indoor-s1 --agents ground
+
+The result goes to --json FILE, else to eval.json next to the checkpoint.
+"""
+
+
+def register(subparsers):
+    p = subparsers.add_parser("eval", help=HELP, description=HELP + ".", epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint", metavar="RUN_OR_CKPT", help="run folder (its student.pt) or a .pt checkpoint")
+    p.add_argument("--data", metavar="DIR", required=True, help="dataset folder")
+    p.add_argument("--agents", metavar="A[,B]", help="robots present, by name or role (default: all the model uses)")
+    p.add_argument("--modalities", metavar="M[,N]", help="modalities present: rgb, depth (default: all it uses)")
+    p.add_argument("--json", metavar="FILE", help="where to write the result (default: eval.json beside the checkpoint)")
+    p.add_argument("--split", choices=["all", "train", "val"], default="all",
+                   help="all frames (default) or the run's recorded train/val sequences")
+    p.add_argument("--size", type=int, help="input side in pixels (default: the one it was trained at)")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def run(args) -> int:
+    from caml_seg.evaluate import run_cli
+
+    return run_cli(args)

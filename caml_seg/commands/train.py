@@ -1,0 +1,68 @@
+"""``caml-seg train``: teacher stage, then distillation into the deployed student."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "train a variant: the teacher, then the student distilled from it"
+EPILOG = """\
+Settings are layered: the CPU-sized default preset (or --preset paper) < --config FILE <
+the options above < key=value overrides. Keys include epochs, teacher_epochs, student_epochs,
+batch_size, lr, size, seed, workers, decoder (fcn32s|fcn8s), temperature, alpha,
+agent_dropout, val_fraction, val_sequences, device, threads; see caml_seg/configs/default.yaml.
+An unknown key is an error.
+
+examples:
+  caml-seg train --variant prefusion                      # embedded default data, a few minutes on CPU
+  caml-seg train --variant caml --data datasets/indoor-s0 --out runs/caml epochs=20 size=128
+  caml-seg train --variant caml --data D --teacher runs/caml/teacher.pt --out runs/caml-s2
+  caml-seg train --variant caml --data D --out runs/caml --resume epochs=30
+  caml-seg train --variant prefusion --data D --preset paper     # 224², batch 32, 200 epochs (GPU)
+"""
+
+
+def register(subparsers):
+    p = subparsers.add_parser("train", help=HELP, description=HELP + ".", epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--variant", choices=["fcn", "aml", "caml", "prefusion"],
+                   help="what to train (required unless --resume reads it from the run)")
+    p.add_argument("--data", metavar="DIR", help="dataset folder (default: the embedded default dataset)")
+    p.add_argument("--out", metavar="RUN", help="run folder (default: runs/<variant>-<time>)")
+    p.add_argument("--config", metavar="FILE", help="YAML file of config keys")
+    p.add_argument("--teacher", metavar="CKPT", help="use this teacher.pt and train only the student")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoints")
+    p.add_argument("--preset", choices=["default", "paper"], default=None,
+                   help="default: CPU-sized; paper: 224², batch 32, 200 epochs, Adam 1e-3, cosine")
+    p.add_argument("--pretrained", metavar="PATH", help="local torchvision ResNet-18 state dict for the encoders")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    return p
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    import yaml
+
+    from caml_seg.errors import DataError, UsageError
+    from caml_seg.train import resolve_config, train
+
+    options = {"variant": args.variant, "data": args.data, "out": args.out, "teacher": args.teacher,
+               "pretrained": args.pretrained}
+    preset = args.preset or "default"
+    config_file = args.config
+    if args.resume:
+        if not args.out:
+            raise UsageError("--resume needs --out RUN (the run folder to continue)")
+        saved = Path(args.out) / "config.yaml"
+        if not saved.exists():
+            raise DataError(saved, "missing: nothing to resume in this folder")
+        recorded = yaml.safe_load(saved.read_text())
+        if args.preset is None:
+            preset = recorded.get("preset", "default")
+        if args.variant and args.variant != recorded.get("variant"):
+            raise UsageError(f"{args.out} trains {recorded.get('variant')}, not {args.variant}")
+        if config_file is None:
+            config_file = saved
+    cfg = resolve_config(preset, config_file, options, args.overrides)
+    train(cfg, resume=args.resume)
+    return 0

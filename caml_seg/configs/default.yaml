@@ -1,0 +1,46 @@
+# caml-seg training defaults: CPU-sized, so that `caml-seg train --variant prefusion` on the
+# embedded default dataset finishes in minutes on a 2-core laptop. Every key can be changed
+# with `--config FILE` (a YAML mapping of these keys) or `key=value` on the command line;
+# an unknown key is an error. The resolved set is written to <run>/config.yaml.
+
+# what to train on and where the run goes (also --variant / --data / --out)
+variant: null            # fcn | aml | caml | prefusion
+data: null               # dataset folder; null = the embedded default dataset
+out: null                # run folder; null = runs/<variant>-<timestamp>
+
+# schedule
+epochs: 12               # epochs of each stage (teacher, then student)
+teacher_epochs: null     # null = epochs
+student_epochs: null     # null = epochs
+batch_size: 16
+lr: 0.001                # Adam
+weight_decay: 0.0
+min_lr: 0.0              # cosine annealing floor (eta_min)
+seed: 0
+
+# inputs and model
+size: 96                 # square input side in pixels
+decoder: fcn8s           # fcn32s (the paper's) | fcn8s (adds the ego robot's stride-16/8 skips)
+heads: 8                 # heads of the RGB↔depth cross-attention
+depth_max: 20.0          # metres mapped to 1 by the log depth normalisation (models/encoders.py)
+pretrained: null         # local torchvision ResNet-18 state dict for every encoder (also --pretrained)
+clean: false             # train on the simulator's noise-free images instead of the noisy ones
+
+# distillation (student stage)
+teacher: null            # an existing teacher.pt: skip the teacher stage (also --teacher)
+temperature: 4.0
+alpha: 0.9
+agent_dropout: 0.0       # chance per sample to drop the aerial robot in training (single-robot robustness)
+
+# split (by sequence): val = the last ceil(val_fraction · n) sequences unless listed
+val_fraction: 0.2
+train_sequences: null
+val_sequences: null
+
+# machine
+device: auto             # auto | cpu | cuda | cuda:N
+workers: 1               # DataLoader worker processes (0 = load in the training process)
+threads: null            # torch CPU threads; null = torch's default
+amp: true                # mixed precision on CUDA (ignored on CPU)
+channels_last: true      # channels_last memory format on CUDA (ignored on CPU)
+progress: true           # progress bars

@@ -1,0 +1,145 @@
+"""Evaluation: dataset-level confusion-matrix mIoU of a trained model, with chosen test-time inputs.
+
+``evaluate(checkpoint, data, agents=None, modalities=None)`` loads a run's student (or any
+checkpoint), feeds it the dataset's frames with only the chosen robots and modalities present
+(everything else is marked absent, as when a robot is out of range), and returns the
+:class:`~caml_seg.metrics.ConfusionMatrix` result. ``eval.json`` holds that result plus
+``classes`` (names by id), ``variant``, ``stage``, ``agents``, ``modalities`` and where the
+numbers come from. NaN (a class in neither prediction nor truth) is written as null.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+from caml_seg.errors import UsageError
+
+
+def evaluate_model(model, loader, num_classes: int, device, channels_last: bool = False, amp: bool = False,
+                   progress: bool = True) -> dict:
+    """Confusion-matrix metrics of ``model`` over every batch of ``loader``."""
+    import torch
+    from tqdm import tqdm
+
+    from caml_seg.metrics import ConfusionMatrix
+    from caml_seg.train import to_device
+
+    cm = ConfusionMatrix(num_classes)
+    was_training = model.training
+    model.eval()
+    with torch.inference_mode():
+        for batch in tqdm(loader, desc="eval", unit="batch", disable=not progress, leave=False, file=sys.stderr):
+            b = to_device(batch, device, channels_last)
+            with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
+                logits = model(b["inputs"], b["present"])
+            cm.update(logits.argmax(dim=1), b["label"])
+    model.train(was_training)
+    return cm.compute()
+
+
+def write_eval(path: str | Path, result: dict, info: dict, agents: list[str], modalities: list[str],
+               extra: dict | None = None) -> dict:
+    """Write ``eval.json`` atomically (DESIGN.md §5); returns what was written."""
+    from caml_seg.metrics import json_safe
+
+    obj = {
+        **result,
+        "classes": [c["name"] for c in info["classes"]],
+        "variant": info["variant"],
+        "stage": info["stage"],
+        "agents": list(agents),
+        "modalities": list(modalities),
+        **(extra or {}),
+    }
+    obj = json_safe(obj)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)
+    return obj
+
+
+def _split_list(value: str | None) -> list[str] | None:
+    if value is None:
+        return None
+    items = [v.strip() for v in value.split(",") if v.strip()]
+    if not items:
+        raise UsageError(f"empty list {value!r}")
+    return items
+
+
+def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all", size: int | None = None,
+             batch_size: int = 16, workers: int = 1, device: str = "auto", progress: bool = True):
+    """Evaluate a run folder or checkpoint on ``data``; returns ``(result, info, agents, modalities)``.
+
+    ``agents``: agent names or roles to keep present (default: every robot the model uses);
+    ``modalities``: modality names (default: every one the model uses). ``split``: ``all``
+    frames of the dataset, or the ``train``/``val`` sequences recorded in the run's config.yaml.
+    """
+    import yaml
+
+    from caml_seg.data.format import MODALITIES, DatasetReader
+    from caml_seg.data.torch_dataset import SegmentationDataset, resolve_roles
+    from caml_seg.models import load_checkpoint
+    from caml_seg.train import make_loader, select_device
+
+    dev = select_device(device)
+    model, info = load_checkpoint(checkpoint, dev)
+    model_roles = list(dict.fromkeys(r for r, _ in info["inputs"]))
+    model_mods = list(dict.fromkeys(m for _, m in info["inputs"]))
+    reader = DatasetReader(data)
+    if len(reader.info.classes) != info["num_classes"]:
+        raise UsageError(f"the model predicts {info['num_classes']} classes, {reader.root} has "
+                         f"{len(reader.info.classes)}: evaluate on data with the class table it was trained on")
+    roles = model_roles if agents is None else resolve_roles(reader, agents)
+    for r in roles:
+        if r not in model_roles:
+            raise UsageError(f"the {info['variant']} {info['stage']} does not use the {r} robot "
+                             f"(it uses {', '.join(model_roles)})")
+    if "ground" not in roles:
+        raise UsageError("the ground robot (the ego, whose view is segmented) must be among --agents")
+    mods = model_mods if modalities is None else list(modalities)
+    for m in mods:
+        if m not in MODALITIES:
+            raise UsageError(f"unknown modality {m!r}; known: {', '.join(MODALITIES)}")
+        if m not in model_mods:
+            raise UsageError(f"the {info['variant']} {info['stage']} does not use {m} (it uses {', '.join(model_mods)})")
+    sequences = None
+    if split != "all":
+        run_dir = Path(info["path"]).parent
+        try:
+            cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+            sequences = cfg["run"]["split"][split]
+        except (OSError, KeyError, TypeError):
+            raise UsageError(f"--split {split} needs the run's config.yaml next to {info['path']}") from None
+    ds = SegmentationDataset(data, sequences=sequences, size=size or info["size"], roles=roles, modalities=mods)
+    if len(ds) == 0:
+        raise UsageError(f"{reader.root} has no labelled frames to evaluate on")
+    cfg = {"batch_size": batch_size, "workers": workers, "seed": 0}
+    result = evaluate_model(model, make_loader(ds, cfg, shuffle=False, device=dev), info["num_classes"], dev,
+                            progress=progress)
+    return result, info, roles, mods, ds
+
+
+def run_cli(args) -> int:
+    """``caml-seg eval`` (see caml_seg.commands.eval)."""
+    from caml_seg.metrics import format_table
+
+    result, info, roles, mods, ds = evaluate(
+        args.checkpoint, args.data, agents=_split_list(args.agents), modalities=_split_list(args.modalities),
+        split=args.split, size=args.size, batch_size=args.batch_size, workers=args.workers, device=args.device,
+        progress=not args.quiet,
+    )
+    target = Path(args.json) if args.json else Path(info["path"]).parent / "eval.json"
+    write_eval(target, result, info, roles, mods,
+               extra={"data": str(ds.root), "split": args.split, "sequences": ds.sequences,
+                      "checkpoint": info["path"], "frames": len(ds)})
+    print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {len(ds)} frames, "
+          f"agents {','.join(roles)}, modalities {','.join(mods)}:")
+    print(format_table(result, [c["name"] for c in info["classes"]]))
+    print(f"wrote {target}")
+    return 0

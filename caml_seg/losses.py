@@ -1,0 +1,39 @@
+"""Segmentation losses: cross-entropy with ignore label, and pixel-wise knowledge distillation."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+IGNORE_INDEX = 255
+
+
+def cross_entropy(logits: torch.Tensor, target: torch.Tensor, ignore_index: int = IGNORE_INDEX) -> torch.Tensor:
+    """Mean cross-entropy over pixels whose label is not ``ignore_index`` (0 when there are none)."""
+    valid = target != ignore_index
+    n = valid.sum()
+    if int(n) == 0:
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits.float(), target, ignore_index=ignore_index, reduction="sum") / n
+
+
+def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, target: torch.Tensor,
+            temperature: float = 4.0, alpha: float = 0.9, ignore_index: int = IGNORE_INDEX) -> torch.Tensor:
+    """``(1-α)·CE(target, S) + α·T²·KL(softmax(T_logits/T) ‖ softmax(S_logits/T))``.
+
+    Both terms are averaged over the pixels whose label is not ignored (the KL summed over
+    classes at each pixel). The teacher is not differentiated. Logits are (B, C, H, W),
+    ``target`` (B, H, W) int64.
+    """
+    valid = target != ignore_index
+    n = valid.sum()
+    if int(n) == 0:
+        return student_logits.sum() * 0.0
+    s = student_logits.float()
+    t = teacher_logits.detach().float()
+    ce = F.cross_entropy(s, target, ignore_index=ignore_index, reduction="sum") / n
+    log_ps = F.log_softmax(s / temperature, dim=1)
+    log_pt = F.log_softmax(t / temperature, dim=1)
+    kl = (log_pt.exp() * (log_pt - log_ps)).sum(dim=1)  # (B, H, W)
+    kl = (kl * valid).sum() / n
+    return (1.0 - alpha) * ce + alpha * temperature**2 * kl

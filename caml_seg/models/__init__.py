@@ -1,0 +1,62 @@
+"""Models: encoders ▸ fusion ▸ decoder, one class for every variant and stage.
+
+Entry points::
+
+    build_model(variant, stage, num_classes, decoder="fcn32s", heads=8, depth_max=20.0, pretrained=None)
+    load_checkpoint(path_or_run_dir) -> (model, info)
+    count_params(model) -> int
+
+``model(batch["inputs"], batch["present"])`` returns logits (B, num_classes, H, W).
+"""
+
+from __future__ import annotations
+
+from caml_seg.models.checkpoint import load_checkpoint, save_checkpoint
+from caml_seg.models.segmenter import CollaborativeSegmenter
+from caml_seg.models.variants import STAGES, VARIANTS, stages_of
+
+__all__ = [
+    "STAGES",
+    "VARIANTS",
+    "CollaborativeSegmenter",
+    "build_model",
+    "count_params",
+    "load_checkpoint",
+    "save_checkpoint",
+    "stages_of",
+]
+
+
+def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "fcn32s", heads: int = 8,
+                depth_max: float = 20.0, pretrained=None) -> CollaborativeSegmenter:
+    """The ``stage`` ("teacher" | "student") model of ``variant`` ("fcn" | "aml" | "caml" | "prefusion").
+
+    ``decoder`` is "fcn32s" (the paper's) or "fcn8s" (with ego skips, for small inputs);
+    ``pretrained`` a local torchvision ResNet-18 state-dict file loaded into every encoder.
+    """
+    from caml_seg.errors import UsageError
+
+    if variant not in VARIANTS:
+        raise UsageError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
+    if stage not in STAGES:
+        raise UsageError(f"unknown stage {stage!r}; known: {', '.join(STAGES)}")
+    spec = VARIANTS[variant]
+    inputs = spec[stage]
+    if inputs is None:
+        raise UsageError(f"variant {variant!r} has no {stage} (it trains a single model, the student)")
+    model = CollaborativeSegmenter(inputs, num_classes, fusion_order=spec["fusion_order"], decoder=decoder,
+                                   heads=heads, depth_max=depth_max)
+    model.variant, model.stage = variant, stage
+    model.build_args = {"variant": variant, "stage": stage, "num_classes": int(num_classes), "decoder": decoder,
+                        "heads": int(heads), "depth_max": float(depth_max)}
+    if pretrained:
+        from caml_seg.models.encoders import load_pretrained, read_torchvision_state_dict
+
+        state = read_torchvision_state_dict(pretrained)
+        for enc in model.encoders.values():
+            load_pretrained(enc, state, pretrained)
+    return model
+
+
+def count_params(model) -> int:
+    return sum(p.numel() for p in model.parameters())

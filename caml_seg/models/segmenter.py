@@ -1,0 +1,180 @@
+"""One segmentation model for every variant, teacher and student: encoders ▸ fusion ▸ decoder.
+
+What a model sees is a list of (role, modality) inputs; which variant it is only decides that
+list and the fusion order:
+
+* ``agents_first`` (CAML): per modality, fuse the agents (concat + 1×1 conv), then fuse the
+  modalities (RGB attends to depth).
+* ``modalities_first`` (Pre-fusion CAML): per agent, RGB attends to depth, then fuse the agents.
+
+A stage with a single agent has no agent fusion, one with a single modality no cross-attention,
+so the FCN and AML students are a single encoder and the decoder.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from caml_seg.models.decoder import FCNHead
+from caml_seg.models.encoders import FEATURE_CHANNELS, STAGE_CHANNELS, ResNet18Encoder, normalize_depth
+from caml_seg.models.fusion import AgentFusion, CrossModalAttention
+
+EGO = "ground"
+QUERY_MODALITY = "rgb"
+FUSION_ORDERS = ("agents_first", "modalities_first")
+
+
+def _key(role: str, modality: str) -> str:
+    return f"{role}_{modality}"
+
+
+class CollaborativeSegmenter(nn.Module):
+    """Segment the ego (ground) robot's view from any subset of its (role, modality) inputs.
+
+    ``forward(inputs, present)`` takes the batch dicts of :mod:`caml_seg.data.torch_dataset`:
+    ``inputs[role][modality]`` (B, C, H, W) — RGB ImageNet-normalised, depth in metres with
+    0 = invalid — and ``present[role][modality]`` (B,) bool. Inputs the model knows but the
+    batch lacks (a role not loaded, ``present`` False) count as absent; extra inputs are
+    ignored. Returns logits (B, num_classes, H, W).
+    """
+
+    def __init__(self, inputs, num_classes: int, fusion_order: str = "agents_first", decoder: str = "fcn32s",
+                 heads: int = 8, depth_max: float = 20.0):
+        super().__init__()
+        self.inputs = [(str(r), str(m)) for r, m in inputs]
+        if (EGO, QUERY_MODALITY) not in self.inputs:
+            raise ValueError(f"every model needs the ego input ({EGO}, {QUERY_MODALITY}); got {self.inputs}")
+        if fusion_order not in FUSION_ORDERS:
+            raise ValueError(f"unknown fusion order {fusion_order!r}; known: {', '.join(FUSION_ORDERS)}")
+        self.num_classes = int(num_classes)
+        self.fusion_order = fusion_order
+        self.depth_max = float(depth_max)
+        self.agents = list(dict.fromkeys(r for r, _ in self.inputs))
+        self.modalities = list(dict.fromkeys(m for _, m in self.inputs))
+        for role in self.agents:
+            if (role, QUERY_MODALITY) not in self.inputs:
+                raise ValueError(f"agent {role!r} has no {QUERY_MODALITY} input; got {self.inputs}")
+        c = FEATURE_CHANNELS
+        self.encoders = nn.ModuleDict(
+            {_key(r, m): ResNet18Encoder(in_channels=3 if m == "rgb" else 1) for r, m in self.inputs}
+        )
+        self.context_modalities = [m for m in self.modalities if m != QUERY_MODALITY]
+        if fusion_order == "agents_first":
+            # one agent fusion per modality (over the agents that have it), then one cross-attention
+            self.agent_fusion = nn.ModuleDict({
+                m: AgentFusion([r for r in self.agents if (r, m) in self.inputs], c)
+                for m in self.modalities if sum((r, m) in self.inputs for r in self.agents) > 1
+            })
+            self.cross_modal = nn.ModuleDict({m: CrossModalAttention(c, heads) for m in self.context_modalities})
+        else:
+            # one cross-attention per agent (and context modality it has), then one agent fusion
+            self.cross_modal = nn.ModuleDict({
+                _key(r, m): CrossModalAttention(c, heads)
+                for r in self.agents for m in self.context_modalities if (r, m) in self.inputs
+            })
+            self.agent_fusion = nn.ModuleDict({QUERY_MODALITY: AgentFusion(self.agents, c)} if len(self.agents) > 1 else {})
+        self.decoder = FCNHead(c, num_classes, kind=decoder, skip_channels=(STAGE_CHANNELS["c4"], STAGE_CHANNELS["c3"]))
+
+    # ----------------------------------------------------------------------------- encoding
+
+    def _reference(self, inputs) -> torch.Tensor:
+        for r, m in self.inputs:
+            x = inputs.get(r, {}).get(m)
+            if x is not None:
+                return x
+        raise ValueError(f"the batch holds none of this model's inputs {self.inputs}")
+
+    def _encode(self, inputs, present, ref: torch.Tensor):
+        """Per-input feature maps, zero where absent; encoders run only on present samples."""
+        b, (h, w) = ref.shape[0], ref.shape[-2:]
+        feats, masks = {}, {}
+        for r, m in self.inputs:
+            x = inputs.get(r, {}).get(m)
+            p = None if present is None else present.get(r, {}).get(m)
+            if x is None:
+                p = torch.zeros(b, dtype=torch.bool, device=ref.device)
+            elif p is None:
+                p = torch.ones(b, dtype=torch.bool, device=ref.device)
+            p = p.to(device=ref.device, dtype=torch.bool).reshape(b)
+            masks[(r, m)] = p
+            keep = (r, m) == (EGO, QUERY_MODALITY) and self.decoder.kind == "fcn8s"
+            n = int(p.sum())
+            if n == 0:
+                feats[(r, m)] = self._zeros(b, h, w, ref, keep)
+                continue
+            if m == "depth":
+                x = normalize_depth(x, self.depth_max)
+            enc = self.encoders[_key(r, m)]
+            if n == b:
+                out = enc(x)
+            else:
+                part = enc(x[p])
+                out = {}
+                for k, v in part.items():
+                    full = v.new_zeros((b, *v.shape[1:]))
+                    full[p] = v
+                    out[k] = full
+            feats[(r, m)] = out if keep else {"c5": out["c5"]}
+        return feats, masks
+
+    def _zeros(self, b, h, w, ref, keep):
+        # the shapes a ResNet produces for an (h, w) input: ceil-halving five times for c5
+        sizes = {}
+        hh, ww = h, w
+        for stride in (2, 4, 8, 16, 32):
+            hh, ww = (hh + 1) // 2, (ww + 1) // 2
+            sizes[stride] = (hh, ww)
+        z = {"c5": ref.new_zeros((b, STAGE_CHANNELS["c5"], *sizes[32]))}
+        if keep:
+            z["c4"] = ref.new_zeros((b, STAGE_CHANNELS["c4"], *sizes[16]))
+            z["c3"] = ref.new_zeros((b, STAGE_CHANNELS["c3"], *sizes[8]))
+        return z
+
+    # ----------------------------------------------------------------------------- fusion
+
+    def _fuse_agents(self, modality: str, maps: dict, masks: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        roles = [r for r in self.agents if (r, modality) in maps]
+        if modality in self.agent_fusion:
+            fused = self.agent_fusion[modality]({r: maps[(r, modality)] for r in roles},
+                                                {r: masks[(r, modality)] for r in roles})
+        else:
+            fused = maps[(roles[0], modality)]
+        present = torch.stack([masks[(r, modality)] for r in roles]).any(dim=0)
+        return fused, present
+
+    def fuse(self, maps: dict, masks: dict) -> torch.Tensor:
+        """(role, modality) → stride-32 map, to the one fused map the decoder reads."""
+        if self.fusion_order == "agents_first":
+            x, _ = self._fuse_agents(QUERY_MODALITY, maps, masks)
+            for m in self.context_modalities:
+                ctx, ctx_present = self._fuse_agents(m, maps, masks)
+                x = self.cross_modal[m](x, ctx, ctx_present)
+            return x
+        per_agent, agent_masks = {}, {}
+        for r in self.agents:
+            x = maps[(r, QUERY_MODALITY)]
+            for m in self.context_modalities:
+                if (r, m) in maps:
+                    x = self.cross_modal[_key(r, m)](x, maps[(r, m)], masks[(r, m)])
+            per_agent[(r, QUERY_MODALITY)] = x
+            agent_masks[(r, QUERY_MODALITY)] = torch.stack(
+                [masks[(r, m)] for m in self.modalities if (r, m) in masks]).any(dim=0)
+        x, _ = self._fuse_agents(QUERY_MODALITY, per_agent, agent_masks)
+        return x
+
+    def forward(self, inputs: dict, present: dict | None = None) -> torch.Tensor:
+        ref = self._reference(inputs)
+        feats, masks = self._encode(inputs, present, ref)
+        x = self.fuse({k: v["c5"] for k, v in feats.items()}, masks)
+        ego = feats[(EGO, QUERY_MODALITY)]
+        return self.decoder(x, out_size=tuple(ref.shape[-2:]), skips=ego if self.decoder.kind == "fcn8s" else None)
+
+    # ----------------------------------------------------------------------------- helpers
+
+    def shared_map_shape(self, size: int) -> tuple[int, int, int]:
+        """(C, h, w) of the stride-32 map one robot sends another at input side ``size``."""
+        s = size
+        for _ in range(5):
+            s = (s + 1) // 2
+        return FEATURE_CHANNELS, s, s

@@ -1,0 +1,26 @@
+"""The four variants (DESIGN.md §4): which (role, modality) inputs each stage sees, fusion order."""
+
+from __future__ import annotations
+
+GROUND_RGB = [("ground", "rgb")]
+GROUND_RGBD = [("ground", "rgb"), ("ground", "depth")]
+BOTH_RGB = [("ground", "rgb"), ("aerial", "rgb")]
+BOTH_RGBD = [("ground", "rgb"), ("ground", "depth"), ("aerial", "rgb"), ("aerial", "depth")]
+
+#: variant → {"teacher": inputs or None, "student": inputs, "fusion_order": ..., "title": ...}
+VARIANTS = {
+    "fcn": {"teacher": None, "student": GROUND_RGB, "fusion_order": "agents_first",
+            "title": "FCN baseline: ground robot RGB only"},
+    "aml": {"teacher": GROUND_RGBD, "student": GROUND_RGB, "fusion_order": "agents_first",
+            "title": "AML: ground RGB+depth teacher → ground RGB student"},
+    "caml": {"teacher": BOTH_RGBD, "student": BOTH_RGB, "fusion_order": "agents_first",
+             "title": "CAML: agents fused per modality, then RGB↔depth cross-attention"},
+    "prefusion": {"teacher": BOTH_RGBD, "student": BOTH_RGB, "fusion_order": "modalities_first",
+                  "title": "Pre-fusion CAML: RGB↔depth cross-attention per agent, then agents fused"},
+}
+STAGES = ("teacher", "student")
+
+
+def stages_of(variant: str) -> list[str]:
+    """The stages a variant trains, in order (fcn has only its one model, stored as the student)."""
+    return ["student"] if VARIANTS[variant]["teacher"] is None else ["teacher", "student"]

@@ -1,0 +1,559 @@
+"""Training: the teacher stage (cross-entropy), then the distillation stage (``kd_loss``).
+
+``train(config)`` runs a whole variant into a run folder::
+
+    <run>/config.yaml      every resolved setting, the split and the dataset actually used
+    <run>/teacher.pt       best teacher (by validation mIoU); teacher_last.pt: last, for --resume
+    <run>/student.pt       best student (the deployed model);  student_last.pt likewise
+    <run>/metrics.jsonl    one line per epoch and stage
+    <run>/eval.json        the best student on the validation split (caml_seg.evaluate)
+
+Configuration is layered: ``configs/default.yaml`` < ``--preset`` < ``--config FILE`` <
+command-line options < ``key=value`` overrides. Unknown keys are errors.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import shutil
+import sys
+import time
+from importlib import resources
+from pathlib import Path
+
+import yaml
+
+from caml_seg.errors import DataError, UsageError
+
+PRESETS = ("default", "paper")
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+def preset_config(name: str) -> dict:
+    """The settings of a preset: default.yaml, with the preset's file on top."""
+    if name not in PRESETS:
+        raise UsageError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    cfg = yaml.safe_load(resources.files("caml_seg.configs").joinpath("default.yaml").read_text())
+    if name != "default":
+        cfg.update(yaml.safe_load(resources.files("caml_seg.configs").joinpath(f"{name}.yaml").read_text()))
+    return cfg
+
+
+def _coerce(key: str, value, default):
+    """Check ``value`` against the type of the default setting (ints may stand for floats)."""
+    if value is None or default is None:
+        return value
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        raise UsageError(f"config key {key!r} must be true or false, got {value!r}")
+    if isinstance(default, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise UsageError(f"config key {key!r} must be an integer, got {value!r}")
+    if isinstance(default, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)  # YAML 1.1 reads "1e-3" as a string
+            except ValueError:
+                pass
+        raise UsageError(f"config key {key!r} must be a number, got {value!r}")
+    if isinstance(default, str):
+        return str(value)
+    return value
+
+
+#: keys a written config.yaml holds besides the settings: how it was made, what the run found
+RECORD_KEYS = ("preset", "run")
+
+
+def merge_config(cfg: dict, updates: dict, source: str) -> dict:
+    defaults = preset_config("default")
+    out = dict(cfg)
+    for key, value in updates.items():
+        if key in RECORD_KEYS:
+            continue
+        if key not in defaults:
+            raise UsageError(f"unknown config key {key!r} (from {source}); known keys: {', '.join(sorted(defaults))}")
+        out[key] = _coerce(key, value, defaults[key])
+    return out
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["epochs=3", "lr=1e-4"]`` → ``{"epochs": 3, "lr": 1e-4}`` (values parsed as YAML)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"expected key=value, got {item!r}")
+        try:
+            out[key.strip()] = yaml.safe_load(value) if value != "" else None
+        except yaml.YAMLError:
+            out[key.strip()] = value
+    return out
+
+
+def load_config_file(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        obj = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise DataError(path, "config file not found") from None
+    except yaml.YAMLError as exc:
+        raise DataError(path, f"is not valid YAML ({exc})") from None
+    if obj is None:
+        return {}
+    if not isinstance(obj, dict):
+        raise DataError(path, "a config file must be a YAML mapping of config keys")
+    return obj
+
+
+def resolve_config(preset: str = "default", config_file=None, options: dict | None = None,
+                   overrides: list[str] | None = None) -> dict:
+    """The layered configuration (module docstring); ``options`` are the CLI's named flags."""
+    cfg = preset_config(preset)
+    if config_file:
+        cfg = merge_config(cfg, load_config_file(config_file), str(config_file))
+    if options:
+        cfg = merge_config(cfg, {k: v for k, v in options.items() if v is not None}, "command line")
+    if overrides:
+        cfg = merge_config(cfg, parse_overrides(overrides), "key=value")
+    cfg["preset"] = preset
+    return validate_config(cfg)
+
+
+def validate_config(cfg: dict) -> dict:
+    from caml_seg.models import VARIANTS
+    from caml_seg.models.decoder import DECODERS
+
+    if cfg.get("variant") not in VARIANTS:
+        raise UsageError(f"--variant must be one of {', '.join(VARIANTS)} (got {cfg.get('variant')!r})")
+    if cfg["decoder"] not in DECODERS:
+        raise UsageError(f"decoder must be one of {', '.join(DECODERS)} (got {cfg['decoder']!r})")
+    for key in ("epochs", "batch_size", "size"):
+        if cfg[key] < 1:
+            raise UsageError(f"{key} must be at least 1 (got {cfg[key]})")
+    for key in ("teacher_epochs", "student_epochs"):
+        if cfg[key] is not None and (not isinstance(cfg[key], int) or cfg[key] < 0):
+            raise UsageError(f"{key} must be null or an integer ≥ 0 (got {cfg[key]!r})")
+    if cfg["size"] < 32:
+        raise UsageError(f"size must be at least 32 pixels (the encoder's stride), got {cfg['size']}")
+    if cfg["workers"] < 0:
+        raise UsageError(f"workers must be ≥ 0 (got {cfg['workers']})")
+    if not cfg["lr"] > 0:
+        raise UsageError(f"lr must be positive (got {cfg['lr']})")
+    if not 0.0 <= cfg["alpha"] <= 1.0:
+        raise UsageError(f"alpha must be in [0, 1] (got {cfg['alpha']})")
+    if not cfg["temperature"] > 0:
+        raise UsageError(f"temperature must be positive (got {cfg['temperature']})")
+    if not 0.0 <= cfg["agent_dropout"] < 1.0:
+        raise UsageError(f"agent_dropout must be in [0, 1) (got {cfg['agent_dropout']})")
+    if not 0.0 < cfg["val_fraction"] < 1.0:
+        raise UsageError(f"val_fraction must be in (0, 1) (got {cfg['val_fraction']})")
+    for key in ("train_sequences", "val_sequences"):
+        v = cfg[key]
+        if isinstance(v, str):
+            cfg[key] = [s for s in v.split(",") if s]
+        elif v is not None and not (isinstance(v, list) and all(isinstance(s, str) for s in v)):
+            raise UsageError(f"{key} must be a list of sequence names (got {v!r})")
+    if cfg["variant"] == "fcn" and cfg["teacher"]:
+        raise UsageError("variant fcn has no teacher: drop --teacher")
+    return cfg
+
+
+def stage_epochs(cfg: dict, stage: str) -> int:
+    v = cfg[f"{stage}_epochs"]
+    return cfg["epochs"] if v is None else v
+
+
+# --------------------------------------------------------------------------- data
+
+
+def split_sequences(sequences: list[str], cfg: dict) -> dict:
+    """Train/validation split by sequence (the last ones validate unless the config lists them)."""
+    train, val = cfg["train_sequences"], cfg["val_sequences"]
+    for name in (train or []) + (val or []):
+        if name not in sequences:
+            raise UsageError(f"sequence {name!r} is not in the dataset (it has {', '.join(sequences)})")
+    if val is None:
+        if len(sequences) < 2 and train is None:
+            raise UsageError(
+                f"the dataset has {len(sequences)} sequence(s); a split by sequence needs at least 2 "
+                "(or set val_sequences= and train_sequences= explicitly)"
+            )
+        pool = [s for s in sequences if s not in (train or [])] or sequences
+        k = max(1, math.ceil(cfg["val_fraction"] * len(sequences)))
+        val = pool[-k:]
+    if train is None:
+        train = [s for s in sequences if s not in val]
+    if not train:
+        raise UsageError("no sequences left for training after the validation split")
+    return {"by": "sequence", "train": list(train), "val": list(val)}
+
+
+def stage_needs(variant: str, stage: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Roles and modalities a stage must load (the student stage also feeds the teacher)."""
+    from caml_seg.models import VARIANTS
+
+    spec = VARIANTS[variant]
+    inputs = list(spec["student"])
+    if stage == "teacher" or (stage == "student" and spec["teacher"] is not None):
+        inputs += spec["teacher"]
+    roles = tuple(dict.fromkeys(r for r, _ in inputs))
+    mods = tuple(dict.fromkeys(m for _, m in inputs))
+    return roles, mods
+
+
+def make_loader(ds, cfg: dict, shuffle: bool, device, generator=None):
+    import torch
+    from torch.utils.data import DataLoader, RandomSampler
+
+    from caml_seg.data.torch_dataset import collate
+
+    workers = cfg["workers"]
+    sampler = RandomSampler(ds, generator=generator) if shuffle else None
+    return DataLoader(
+        ds,
+        batch_size=cfg["batch_size"],
+        sampler=sampler,
+        shuffle=False,
+        num_workers=workers,
+        collate_fn=collate,
+        pin_memory=device.type == "cuda",
+        drop_last=shuffle and len(ds) > cfg["batch_size"],
+        persistent_workers=workers > 0,
+        prefetch_factor=4 if workers > 0 else None,
+        worker_init_fn=_worker_init if workers > 0 else None,
+        multiprocessing_context="fork" if workers > 0 and sys.platform == "linux" else None,
+        generator=torch.Generator().manual_seed(cfg["seed"]) if workers > 0 else None,
+    )
+
+
+def _worker_init(_worker_id: int) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # decoding is per-sample; one thread each avoids oversubscription
+
+
+def to_device(batch: dict, device, channels_last: bool = False) -> dict:
+    import torch
+
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    nb = device.type == "cuda"
+    return {
+        "inputs": {r: {m: x.to(device, non_blocking=nb, memory_format=fmt) for m, x in d.items()}
+                   for r, d in batch["inputs"].items()},
+        "present": {r: {m: p.to(device, non_blocking=nb) for m, p in d.items()} for r, d in batch["present"].items()},
+        "label": batch["label"].to(device, non_blocking=nb),
+    }
+
+
+def drop_agents(present: dict, p: float, generator) -> dict:
+    """Mark the aerial robot absent in a random fraction ``p`` of the samples (training only)."""
+    import torch
+
+    if p <= 0 or "aerial" not in present:
+        return present
+    some = next(iter(present["aerial"].values()))
+    drop = (torch.rand(some.shape[0], generator=generator) < p).to(some.device)
+    out = dict(present)
+    out["aerial"] = {m: v & ~drop for m, v in present["aerial"].items()}
+    return out
+
+
+# --------------------------------------------------------------------------- running
+
+
+def select_device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError(f"device {name!r} asked for, but CUDA is not available")
+    return dev
+
+
+def seed_everything(seed: int) -> None:
+    import numpy as np
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def default_run_dir(variant: str) -> Path:
+    return Path("runs") / f"{variant}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _append_jsonl(path: Path, obj: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(obj) + "\n")
+        f.flush()
+
+
+def _trim_metrics(path: Path, keep) -> None:
+    """Drop metric lines of epochs the checkpoints do not hold (after an interrupted run)."""
+    if not path.exists():
+        return
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    kept = [ln for ln in lines if keep(json.loads(ln))]
+    path.write_text("".join(ln + "\n" for ln in kept))
+
+
+def _write_yaml_atomic(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(yaml.safe_dump(obj, sort_keys=False))
+    tmp.replace(path)
+
+
+class Stage:
+    """One stage (teacher or student): model, optimiser, schedule, data, checkpoints."""
+
+    def __init__(self, name, cfg, run_dir, train_ds, val_ds, classes, device, teacher=None):
+        import torch
+
+        from caml_seg.models import build_model
+
+        self.name, self.cfg, self.run_dir, self.device = name, cfg, run_dir, device
+        self.classes = classes
+        self.epochs = stage_epochs(cfg, name)
+        self.teacher = teacher
+        self.model = build_model(
+            cfg["variant"], name, len(classes), decoder=cfg["decoder"], heads=cfg["heads"],
+            depth_max=cfg["depth_max"], pretrained=cfg["pretrained"],
+        ).to(device)
+        self.channels_last = device.type == "cuda" and cfg["channels_last"]
+        if self.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+        fused = device.type in ("cpu", "cuda")
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"],
+                                          fused=fused)
+        self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=max(1, self.epochs),
+                                                                    eta_min=cfg["min_lr"])
+        self.amp = device.type == "cuda" and cfg["amp"]
+        self.amp_dtype = torch.bfloat16 if self.amp and torch.cuda.is_bf16_supported() else torch.float16
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp and self.amp_dtype == torch.float16)
+        self.sample_gen = torch.Generator()
+        self.dropout_gen = torch.Generator()
+        self.train_loader = make_loader(train_ds, cfg, shuffle=True, device=device, generator=self.sample_gen)
+        self.val_loader = make_loader(val_ds, cfg, shuffle=False, device=device)
+        self.start_epoch = 0
+        self.best = -math.inf
+        self.last_path = run_dir / f"{name}_last.pt"
+        self.best_path = run_dir / f"{name}.pt"
+
+    # checkpoints --------------------------------------------------------------------------
+
+    def checkpoint(self, epoch: int, val_miou: float, full: bool) -> dict:
+        ckpt = {
+            "build": dict(self.model.build_args),
+            "inputs": [list(x) for x in self.model.inputs],
+            "classes": self.classes,
+            "size": self.cfg["size"],
+            "epoch": epoch,
+            "epochs": self.epochs,
+            "val_miou": None if math.isnan(val_miou) else float(val_miou),
+            "best_val_miou": None if self.best == -math.inf else float(self.best),
+            "state_dict": {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()},
+        }
+        if full:
+            ckpt["optimizer"] = self.optimizer.state_dict()
+            ckpt["scheduler"] = self.scheduler.state_dict()
+            ckpt["scaler"] = self.scaler.state_dict()
+        return ckpt
+
+    def try_resume(self) -> bool:
+        """Continue from ``<stage>_last.pt``; True when this stage is already complete."""
+        from caml_seg.models.checkpoint import read_checkpoint
+
+        if not self.last_path.exists():
+            return False
+        ckpt = read_checkpoint(self.last_path)
+        self.model.load_state_dict(ckpt["state_dict"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        if self.epochs != ckpt["epochs"]:
+            # more (or fewer) epochs than first planned: stretch the cosine to the new length
+            self.scheduler.T_max = max(1, self.epochs)
+        self.scaler.load_state_dict(ckpt["scaler"])
+        self.start_epoch = int(ckpt["epoch"])
+        self.best = -math.inf if ckpt.get("best_val_miou") is None else float(ckpt["best_val_miou"])
+        return self.start_epoch >= self.epochs
+
+    # loops --------------------------------------------------------------------------------
+
+    def loss(self, batch) -> tuple:
+        import torch
+
+        from caml_seg.losses import cross_entropy, kd_loss
+
+        present = drop_agents(batch["present"], self.cfg["agent_dropout"], self.dropout_gen)
+        with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp):
+            logits = self.model(batch["inputs"], present)
+            if self.teacher is None:
+                return cross_entropy(logits, batch["label"])
+            with torch.no_grad():
+                t_logits = self.teacher(batch["inputs"], batch["present"])
+            return kd_loss(logits, t_logits, batch["label"], temperature=self.cfg["temperature"],
+                           alpha=self.cfg["alpha"])
+
+    def train_epoch(self, epoch: int) -> dict:
+        from tqdm import tqdm
+
+        self.model.train()
+        self.sample_gen.manual_seed(self.cfg["seed"] * 1000 + epoch)
+        self.dropout_gen.manual_seed(self.cfg["seed"] * 1000 + epoch + 7)
+        total, frames, t0 = 0.0, 0, time.perf_counter()
+        bar = tqdm(self.train_loader, desc=f"{self.name} {epoch + 1}/{self.epochs}", unit="batch",
+                   disable=not self.cfg["progress"], leave=False, dynamic_ncols=True, file=sys.stderr)
+        for batch in bar:
+            batch = to_device(batch, self.device, self.channels_last)
+            loss = self.loss(batch)
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scaler.scale(loss).backward()
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            n = batch["label"].shape[0]
+            total += float(loss.detach()) * n
+            frames += n
+            bar.set_postfix(loss=f"{total / frames:.3f}", fps=f"{frames / (time.perf_counter() - t0):.1f}")
+        bar.close()
+        self.scheduler.step()
+        dt = time.perf_counter() - t0
+        return {"train_loss": total / max(frames, 1), "frames_per_s": frames / dt if dt > 0 else 0.0, "train_s": dt}
+
+    def fit(self, metrics_path: Path) -> None:
+        from caml_seg.evaluate import evaluate_model
+        from caml_seg.models.checkpoint import save_checkpoint
+
+        for epoch in range(self.start_epoch, self.epochs):
+            lr = self.optimizer.param_groups[0]["lr"]
+            stats = self.train_epoch(epoch)
+            t0 = time.perf_counter()
+            val = evaluate_model(self.model, self.val_loader, len(self.classes), self.device,
+                                 channels_last=self.channels_last, amp=self.amp, progress=False)
+            miou = val["miou"]
+            improved = not math.isnan(miou) and miou > self.best
+            if improved:
+                self.best = miou
+            # best first, then last: a kill in between resumes from the previous last (safe)
+            if improved or not self.best_path.exists():
+                save_checkpoint(self.checkpoint(epoch + 1, miou, full=False), self.best_path)
+            save_checkpoint(self.checkpoint(epoch + 1, miou, full=True), self.last_path)
+            line = {"stage": self.name, "epoch": epoch + 1, "lr": lr, **stats,
+                    "val_miou": _num(miou), "val_aacc": _num(val["aacc"]), "val_macc": _num(val["macc"]),
+                    "val_s": time.perf_counter() - t0, "best": improved}
+            _append_jsonl(metrics_path, line)
+            if self.cfg["progress"]:
+                print(f"{self.name} epoch {epoch + 1}/{self.epochs}: loss {stats['train_loss']:.4f}  "
+                      f"val mIoU {100 * miou:.2f}%  {stats['frames_per_s']:.1f} frames/s"
+                      + ("  (best)" if improved else ""), flush=True)
+
+
+def _num(x: float):
+    return None if x is None or math.isnan(x) else float(x)
+
+
+def train(cfg: dict, resume: bool = False) -> Path:
+    """Train ``cfg['variant']`` (a resolved config, see :func:`resolve_config`); returns the run folder."""
+    import torch
+
+    from caml_seg.data.torch_dataset import SegmentationDataset
+    from caml_seg.evaluate import evaluate_model, write_eval
+    from caml_seg.metrics import format_table
+    from caml_seg.models import load_checkpoint, stages_of
+
+    if cfg["threads"]:
+        torch.set_num_threads(int(cfg["threads"]))
+    device = select_device(cfg["device"])
+    run_dir = Path(cfg["out"]) if cfg["out"] else default_run_dir(cfg["variant"])
+    if run_dir.exists() and any(run_dir.iterdir()) and not resume:
+        raise UsageError(f"run folder {run_dir} exists and is not empty: use --resume to continue it, or another --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg = dict(cfg, out=str(run_dir))
+
+    if cfg["data"] is None:
+        from caml_seg.data.default import ensure_default_dataset
+
+        cfg["data"] = str(ensure_default_dataset(progress=cfg["progress"]))
+    data = Path(cfg["data"])
+    from caml_seg.data.format import load_info
+
+    info = load_info(data)
+    split = split_sequences(info.sequences, cfg)
+    cfg["run"] = {"split": split, "classes": [c["name"] for c in info.classes], "device": str(device),
+                  "dataset": info.name, "torch": str(torch.__version__)}
+    _write_yaml_atomic(run_dir / "config.yaml", cfg)
+
+    seed_everything(cfg["seed"])
+    metrics_path = run_dir / "metrics.jsonl"
+    stages = stages_of(cfg["variant"])
+
+    teacher = None
+    if cfg["teacher"]:
+        src = Path(cfg["teacher"])
+        teacher, tinfo = load_checkpoint(src, device)
+        if tinfo["variant"] != cfg["variant"] or tinfo["stage"] != "teacher":
+            raise UsageError(f"{src} is the {tinfo['variant']} {tinfo['stage']}, not a {cfg['variant']} teacher")
+        if tinfo["num_classes"] != info.num_classes:
+            raise UsageError(f"{src} predicts {tinfo['num_classes']} classes, the dataset has {info.num_classes}")
+        if src.resolve() != (run_dir / "teacher.pt").resolve():
+            shutil.copyfile(src, run_dir / ".teacher.pt.tmp")
+            (run_dir / ".teacher.pt.tmp").replace(run_dir / "teacher.pt")
+        stages = ["student"]
+
+    if resume:
+        done = {}
+        for st in stages:
+            p = run_dir / f"{st}_last.pt"
+            if p.exists():
+                done[st] = int(torch.load(p, map_location="cpu", weights_only=True)["epoch"])
+        _trim_metrics(metrics_path, lambda r: r.get("epoch", 0) <= done.get(r.get("stage"), 0))
+
+    for st in stages:
+        roles, mods = stage_needs(cfg["variant"], st)
+        common = dict(size=cfg["size"], roles=roles, modalities=mods, clean=cfg["clean"])
+        train_ds = SegmentationDataset(data, sequences=split["train"], **common)
+        val_ds = SegmentationDataset(data, sequences=split["val"], **common)
+        if len(train_ds) == 0 or len(val_ds) == 0:
+            raise DataError(data, f"no labelled frames in the {'train' if len(train_ds) == 0 else 'validation'} "
+                                  f"sequences {split['train'] if len(train_ds) == 0 else split['val']}")
+        if st == "student" and cfg["variant"] != "fcn" and teacher is None:
+            teacher, _ = load_checkpoint(run_dir / "teacher.pt", device)
+        stage = Stage(st, cfg, run_dir, train_ds, val_ds, info.classes, device,
+                      teacher=teacher if st == "student" else None)
+        if stage.teacher is not None:
+            stage.teacher.eval()
+            if stage.channels_last:
+                stage.teacher.to(memory_format=torch.channels_last)
+        if cfg["progress"]:
+            print(f"{cfg['variant']} {st}: {len(train_ds)} train / {len(val_ds)} val frames at {cfg['size']}², "
+                  f"{stage.epochs} epochs on {device}", flush=True)
+        if resume and stage.try_resume():
+            continue
+        stage.fit(metrics_path)
+
+    # final evaluation of the deployed model on the validation split
+    model, minfo = load_checkpoint(run_dir / "student.pt", device)
+    roles = tuple(dict.fromkeys(r for r, _ in minfo["inputs"]))
+    mods = tuple(dict.fromkeys(m for _, m in minfo["inputs"]))
+    val_ds = SegmentationDataset(data, sequences=split["val"], size=cfg["size"], roles=roles, modalities=mods,
+                                 clean=cfg["clean"])
+    result = evaluate_model(model, make_loader(val_ds, cfg, shuffle=False, device=device), minfo["num_classes"],
+                            device, progress=cfg["progress"])
+    write_eval(run_dir / "eval.json", result, minfo, agents=list(roles), modalities=list(mods),
+               extra={"data": str(data), "split": "val", "sequences": split["val"], "checkpoint": minfo["path"]})
+    print(f"\n{cfg['variant']} student on the validation split ({', '.join(split['val'])}), "
+          f"inputs {', '.join(f'{r}/{m}' for r, m in minfo['inputs'])}:")
+    print(format_table(result, [c["name"] for c in minfo["classes"]]))
+    print(f"run folder: {run_dir}", flush=True)
+    return run_dir

@@ -1,0 +1,92 @@
+"""Shared fixtures: a tiny two-robot dataset, generated once per test session.
+
+``toy_world`` writes a procedural two-robot world in the caml-seg format: the ground robot sees
+a wall above a floor with boxes and a person in front, the drone sees the same layout from above.
+Classes differ in colour (with per-frame lighting and pixel noise) and in depth (with invalid
+holes), and the top two rows of every label are 255 (ignore), so every part of the pipeline —
+both robots, both modalities, ignored pixels — is exercised in a few seconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from caml_seg.data import DatasetWriter, depth_to_mm
+
+CLASSES = [
+    {"id": 0, "name": "floor", "color": [128, 64, 128]},
+    {"id": 1, "name": "wall", "color": [102, 102, 156]},
+    {"id": 2, "name": "box", "color": [250, 170, 30]},
+    {"id": 3, "name": "person", "color": [220, 20, 60]},
+]
+AGENTS = [
+    {"name": "ground", "role": "ground", "modalities": ["rgb", "depth"]},
+    {"name": "drone", "role": "aerial", "modalities": ["rgb", "depth"]},
+]
+GROUND_RGB = np.array([[110, 85, 60], [200, 200, 185], [190, 120, 40], [200, 40, 70]], np.float32)
+AERIAL_RGB = np.array([[90, 90, 90], [30, 30, 30], [220, 150, 60], [230, 60, 90]], np.float32)
+
+
+def _layout(rng, size):
+    label = np.zeros((size, size), np.uint8)
+    horizon = int(rng.integers(size // 3, size // 2))
+    label[:horizon] = 1
+    depth = np.empty((size, size), np.float32)
+    rows = np.arange(size, dtype=np.float32)[:, None]
+    depth[:] = 1.0 + 4.0 * np.clip((size - rows) / (size - horizon), 0, 1)
+    depth[:horizon] = 5.0
+    for _ in range(int(rng.integers(1, 3))):
+        w, h = int(rng.integers(size // 6, size // 3)), int(rng.integers(size // 6, size // 3))
+        x0, y1 = int(rng.integers(0, size - w)), int(rng.integers(horizon + h // 2, size))
+        label[max(0, y1 - h):y1, x0:x0 + w] = 2
+        depth[max(0, y1 - h):y1, x0:x0 + w] = 2.5
+    if rng.random() < 0.8:
+        w, h = size // 10, int(size * 0.45)
+        x0, y1 = int(rng.integers(0, size - w)), int(rng.integers(horizon + 4, size))
+        label[max(0, y1 - h):y1, x0:x0 + w] = 3
+        depth[max(0, y1 - h):y1, x0:x0 + w] = 3.0
+    return label, depth
+
+
+def _render(label, palette, rng):
+    light = rng.uniform(0.8, 1.2)
+    rgb = palette[label] * light + rng.normal(0, 10, (*label.shape, 3))
+    return np.clip(rgb, 0, 255).astype(np.uint8)
+
+
+def toy_world(root, frames: int = 8, sequences: int = 3, size: int = 64, seed: int = 0):
+    """Write the procedural world to ``root`` and return it (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    names = [f"seq_{i:03d}" for i in range(sequences)]
+    writer = DatasetWriter(root, name="toy", source="synthetic", classes=CLASSES, agents=AGENTS, ego="ground",
+                           sequences=names, meta={"seed": seed})
+    k = [[size, 0, (size - 1) / 2], [0, size, (size - 1) / 2], [0, 0, 1]]
+    for seq in names:
+        for i in range(frames):
+            label, depth = _layout(rng, size)
+            holes = rng.random(depth.shape) < 0.05
+            g_depth = np.where(holes, 0.0, depth + rng.normal(0, 0.02, depth.shape))
+            g_label = label.copy()
+            g_label[:2] = 255
+            a_label = np.ascontiguousarray(np.rot90(label))
+            agents = {
+                "ground": {"stamp": i / 10, "K": k, "T_world_cam": np.eye(4), "rgb": _render(label, GROUND_RGB, rng),
+                           "depth": depth_to_mm(g_depth), "label": g_label},
+                "drone": {"stamp": i / 10 + 0.01, "K": k, "T_world_cam": np.eye(4),
+                          "rgb": _render(a_label, AERIAL_RGB, rng), "depth": depth_to_mm(8.0 - np.rot90(depth))},
+            }
+            writer.write_frame(seq, i, i / 10, agents)
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """Three sequences of eight 64² frames of the procedural two-robot world."""
+    return toy_world(tmp_path_factory.mktemp("toy"), frames=8, sequences=3, size=64, seed=0)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _torch_threads():
+    torch.set_num_threads(2)
