@@ -25,6 +25,7 @@ COMMANDS = [
     "view",
     "info",
     "bench",
+    "experiment",
 ]
 
 DESCRIPTION = """\

@@ -1,0 +1,258 @@
+"""``caml-seg experiment``: the paper's comparison on the synthetic worlds, over several seeds.
+
+For each world (indoor, outdoor) one dataset is generated (or reused), and for each seed these
+runs are trained with the same settings:
+
+=================  ==========================================================================
+``fcn``            ground RGB only, train and test (the paper's FCN baseline)
+``aml``            ground RGB+depth teacher → ground RGB student (AML)
+``caml``           both robots' RGB+depth teacher → both robots' RGB student (CAML)
+``prefusion``      Pre-fusion CAML, same inputs, RGB↔depth fused inside each robot first
+``rgb2``           both robots' RGB student trained with cross-entropy only (alpha = 0): CAML
+                   without distillation, the control that separates *collaboration* from *KD*
+=================  ==========================================================================
+
+Evaluated on the validation sequences as in training (dataset-level mIoU), plus: the CAML
+teacher itself (RGB-D from both robots) and the CAML and Pre-fusion students tested with the
+ground robot alone. Runs are resumable: a run with an ``eval.json`` is skipped, a partial one is
+continued, so an interrupted experiment picks up where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+from caml_seg.data.format import write_bytes_atomic
+
+#: (row name, run, checkpoint file, test-time agents) in table order.
+ROWS = [
+    ("FCN (ground RGB)", "fcn", "student.pt", None),
+    ("AML (ground RGB-D → RGB)", "aml", "student.pt", None),
+    ("Two-robot RGB, no KD", "rgb2", "student.pt", None),
+    ("CAML", "caml", "student.pt", None),
+    ("Pre-fusion CAML", "prefusion", "student.pt", None),
+    ("CAML teacher (both robots RGB-D)", "caml", "teacher.pt", None),
+    ("CAML student, ground robot alone", "caml", "student.pt", ["ground"]),
+    ("Pre-fusion student, ground robot alone", "prefusion", "student.pt", ["ground"]),
+]
+RUNS = {"fcn": "fcn", "aml": "aml", "caml": "caml", "prefusion": "prefusion", "rgb2": "caml"}
+#: the paper's mIoU (%), indoor / outdoor (REFERENCE.md §1)
+PAPER = {"fcn": (51.2, 56.2), "aml": (55.9, 60.3), "caml": (60.1, 66.8), "prefusion": (59.2, 65.8)}
+DISCUSSION_MARK = "<!-- discussion: text below this line is kept when the experiment rewrites the file -->"
+
+
+def dataset_for(world: str, frames: int, sequences: int, size: int, seed: int, progress: bool) -> Path:
+    import sim_worlds
+    from caml_seg.data.default import data_home
+
+    out = data_home() / f"exp-{world}-f{frames}x{sequences}-s{size}-seed{seed}"
+    marker = out / ".complete"
+    if not marker.exists():
+        sim_worlds.generate(out, world=world, frames=frames, size=size, seed=seed, sequences=sequences,
+                            workers=2, progress=progress)
+        marker.write_text("done\n")
+    return out
+
+
+def train_run(name: str, data: Path, run_dir: Path, seed: int, overrides: list[str], preset: str,
+              teacher: Path | None) -> Path:
+    from caml_seg.train import resolve_config, train
+
+    if (run_dir / "eval.json").exists():
+        return run_dir
+    options = {"variant": RUNS[name], "data": str(data), "out": str(run_dir),
+               "teacher": str(teacher) if teacher else None}
+    extra = [f"seed={seed}"] + (["alpha=0.0"] if name == "rgb2" else [])
+    cfg = resolve_config(preset, None, options, overrides + extra)
+    resume = run_dir.exists() and (run_dir / "config.yaml").exists()
+    train(cfg, resume=resume)
+    return run_dir
+
+
+def evaluate_row(run_dir: Path, ckpt: str, data: Path, agents, batch_size: int) -> dict:
+    from caml_seg.evaluate import evaluate
+
+    result, _info, _roles, _mods, _ds = evaluate(run_dir / ckpt, data, agents=agents, split="val",
+                                                 batch_size=batch_size, workers=1, progress=False)
+    return result
+
+
+def run_experiment(out: Path, worlds: list[str], seeds: list[int], frames: int, sequences: int, gen_size: int,
+                   preset: str, overrides: list[str], data_seed: int = 0, progress: bool = True) -> dict:
+    """Train and evaluate everything; returns (and writes to ``out/results.json``) the raw numbers."""
+    started = time.time()
+    results: dict = {"worlds": {}, "seeds": seeds, "settings": {
+        "frames": frames, "sequences": sequences, "gen_size": gen_size, "preset": preset,
+        "overrides": overrides, "data_seed": data_seed}}
+    batch = 16
+    for world in worlds:
+        data = dataset_for(world, frames, sequences, gen_size, data_seed, progress)
+        classes = json.loads((data / "dataset.json").read_text())["classes"]
+        per_row: dict[str, list[dict]] = {r[0]: [] for r in ROWS}
+        curves: dict[str, list[list]] = {}
+        for seed in seeds:
+            runs = {}
+            for name in ("fcn", "aml", "caml", "prefusion", "rgb2"):
+                if progress:
+                    print(f"\n=== {world} seed {seed}: {name} ===", flush=True)
+                teacher = runs["caml"] / "teacher.pt" if name == "rgb2" else None
+                runs[name] = train_run(name, data, out / world / f"seed{seed}" / name, seed, overrides, preset,
+                                       teacher)
+                curves.setdefault(name, []).append(_curve(runs[name] / "metrics.jsonl"))
+            for row, name, ckpt, agents in ROWS:
+                per_row[row].append(evaluate_row(runs[name], ckpt, data, agents, batch))
+        results["worlds"][world] = {"data": str(data), "classes": [c["name"] for c in classes],
+                                    "rows": per_row, "curves": curves}
+    results["elapsed_s"] = time.time() - started
+    from caml_seg.metrics import json_safe
+
+    write_bytes_atomic(out / "results.json", (json.dumps(json_safe(results), indent=1) + "\n").encode())
+    return results
+
+
+def _curve(metrics: Path) -> list:
+    lines = [json.loads(x) for x in metrics.read_text().splitlines() if x.strip()]
+    return [[ln["stage"], ln["epoch"], ln.get("val_miou")] for ln in lines]
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    vals = [v for v in values if v is not None and not math.isnan(v)]
+    if not vals:
+        return math.nan, math.nan
+    return statistics.fmean(vals), (statistics.stdev(vals) if len(vals) > 1 else 0.0)
+
+
+def _fmt(ms: tuple[float, float]) -> str:
+    m, s = ms
+    return "–" if math.isnan(m) else f"{100 * m:.1f} ± {100 * s:.1f}"
+
+
+def summary(results: dict) -> dict:
+    """Row → world → (mean, std) of mIoU over seeds."""
+    return {
+        row: {w: _mean_std([r["miou"] for r in results["worlds"][w]["rows"][row]]) for w in results["worlds"]}
+        for row, *_ in ROWS
+    }
+
+
+def write_plots(results: dict, folder: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    s = summary(results)
+    worlds = list(results["worlds"])
+    fig, ax = plt.subplots(figsize=(9, 4.2))
+    width = 0.8 / len(worlds)
+    for k, w in enumerate(worlds):
+        means = [100 * s[row][w][0] for row, *_ in ROWS]
+        stds = [100 * s[row][w][1] for row, *_ in ROWS]
+        ax.bar([i + k * width for i in range(len(ROWS))], means, width, yerr=stds, capsize=3, label=w)
+    ax.set_xticks([i + width * (len(worlds) - 1) / 2 for i in range(len(ROWS))])
+    ax.set_xticklabels([r[0] for r in ROWS], rotation=25, ha="right", fontsize=8)
+    ax.set_ylabel("validation mIoU (%)")
+    ax.set_title(f"mIoU, mean ± std over seeds {results['seeds']}")
+    ax.legend()
+    fig.tight_layout()
+    bar = folder / "results_bar.png"
+    fig.savefig(bar, dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, len(worlds), figsize=(5 * len(worlds), 3.6), squeeze=False)
+    for ax, w in zip(axes[0], worlds):
+        for name, runs in results["worlds"][w]["curves"].items():
+            pts = [(ep, m) for st, ep, m in runs[0] if st == "student" and m is not None]
+            if pts:
+                ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], label=name)
+        ax.set_title(f"{w}: student val mIoU per epoch (seed {results['seeds'][0]})")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("mIoU (%)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    curves = folder / "results_curves.png"
+    fig.savefig(curves, dpi=110)
+    plt.close(fig)
+    return [bar, curves]
+
+
+def write_report(results: dict, path: Path, command: str) -> None:
+    s = summary(results)
+    worlds = list(results["worlds"])
+    lines = ["# Results on the synthetic worlds", "",
+             "Generated by `caml-seg experiment` (do not edit above the discussion mark; rerun instead).", "",
+             f"Command: `{command}`", "",
+             f"Settings: {json.dumps(results['settings'])}; seeds {results['seeds']}; "
+             f"wall time {results['elapsed_s'] / 60:.0f} min.", "",
+             "Validation mIoU (%), mean ± std over seeds, dataset-level confusion matrix (ignore = 255).", "",
+             "| method | " + " | ".join(worlds) + " | paper (indoor / outdoor) |",
+             "|---|" + "---:|" * len(worlds) + "---:|"]
+    paper_of = {"FCN (ground RGB)": "fcn", "AML (ground RGB-D → RGB)": "aml", "CAML": "caml",
+                "Pre-fusion CAML": "prefusion"}
+    for row, *_ in ROWS:
+        p = PAPER.get(paper_of.get(row, ""))
+        lines.append(f"| {row} | " + " | ".join(_fmt(s[row][w]) for w in worlds)
+                     + f" | {f'{p[0]} / {p[1]}' if p else '–'} |")
+    lines += ["", "Margins (mIoU points, ours vs the paper's):", "",
+              "| comparison | " + " | ".join(worlds) + " | paper indoor / outdoor |",
+              "|---|" + "---:|" * len(worlds) + "---:|"]
+    for a, b, pa, pb in (("CAML", "AML (ground RGB-D → RGB)", "caml", "aml"),
+                         ("CAML", "FCN (ground RGB)", "caml", "fcn"),
+                         ("Pre-fusion CAML", "AML (ground RGB-D → RGB)", "prefusion", "aml"),
+                         ("CAML", "Two-robot RGB, no KD", None, None)):
+        ours = " | ".join(f"{100 * (s[a][w][0] - s[b][w][0]):+.1f}" for w in worlds)
+        paper = (f"{PAPER[pa][0] - PAPER[pb][0]:+.1f} / {PAPER[pa][1] - PAPER[pb][1]:+.1f}" if pa else "–")
+        lines.append(f"| {a} − {b} | {ours} | {paper} |")
+    lines += ["", "![mIoU per method](results_bar.png)", "", "![training curves](results_curves.png)", ""]
+    for w in worlds:
+        names = results["worlds"][w]["classes"]
+        lines += [f"## Per-class IoU (%), {w}, mean over seeds", "",
+                  "| class | " + " | ".join(r[0] for r in ROWS) + " |", "|---|" + "---:|" * len(ROWS)]
+        for c, cname in enumerate(names):
+            cells = []
+            for row, *_ in ROWS:
+                vals = [r["iou"][c] for r in results["worlds"][w]["rows"][row]]
+                cells.append(_fmt(_mean_std(vals)).split(" ±")[0])
+            lines.append(f"| {cname} | " + " | ".join(cells) + " |")
+        lines.append("")
+    keep = ""
+    if path.exists() and DISCUSSION_MARK in path.read_text():
+        keep = path.read_text().split(DISCUSSION_MARK, 1)[1]
+    text = "\n".join(lines) + "\n" + DISCUSSION_MARK + (keep or "\n\n## Discussion\n\n(to be written)\n")
+    write_bytes_atomic(path, text.encode())
+
+
+def main_cli(args) -> int:
+    from caml_seg.errors import UsageError
+
+    worlds = [w for w in args.worlds.split(",") if w]
+    bad = [w for w in worlds if w not in ("indoor", "outdoor")]
+    if bad:
+        raise UsageError(f"unknown worlds {bad}; known: indoor, outdoor")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s]
+    except ValueError:
+        raise UsageError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    if not seeds:
+        raise UsageError("--seeds is empty")
+    command = "caml-seg " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["experiment"] else "caml-seg experiment"
+    results = run_experiment(Path(args.out), worlds, seeds, args.frames, args.sequences, args.gen_size,
+                             args.preset, list(args.overrides), data_seed=args.data_seed, progress=not args.quiet)
+    report = Path(args.results)
+    write_plots(results, report.parent)
+    write_report(results, report, command)
+    s = summary(results)
+    print("\nmIoU (%), mean ± std over seeds")
+    for row, *_ in ROWS:
+        print(f"  {row:42s} " + "  ".join(f"{w}: {_fmt(s[row][w]):>12s}" for w in results["worlds"]))
+    print(f"wrote {report} and {Path(args.out) / 'results.json'}")
+    return 0
