@@ -1,0 +1,75 @@
+"""``caml-seg predict RUN_OR_CKPT ... --data DIR --rerun ...``: models' predictions side by side."""
+
+from __future__ import annotations
+
+import argparse
+
+from caml_seg.viz.cli import add_frame_args, add_rerun_args
+
+HELP = "stream models' predictions, ground truth and errors to the Rerun viewer (and PNG strips)"
+EPILOG = """\
+examples:
+  caml-seg predict runs/fcn runs/aml runs/caml --data datasets/indoor-s1 --rerun save:/tmp/cmp.rrd
+  caml-seg predict runs/caml/teacher.pt runs/caml --data datasets/indoor-s1 --rerun serve
+  caml-seg predict runs/fcn runs/caml --data datasets/indoor-s1 --strips docs/strips --max-frames 8
+
+Each model gets a prediction layer over the ground robot's image, an error map and a per-frame
+mIoU curve; the final line per model is its mIoU over the frames shown (as `caml-seg eval`
+computes it). Models run at --size, by default the size they were trained at.
+"""
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("predict", help=HELP, description=HELP + ".", epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", nargs="+", metavar="RUN_OR_CKPT",
+                   help="run folders (their student.pt) or .pt checkpoints, one or more")
+    p.add_argument("--data", metavar="DIR", required=True, help="dataset folder")
+    p.add_argument("--size", type=int, metavar="S", help="input side in pixels (default: the models' training size)")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default auto)")
+    add_frame_args(p)
+    add_rerun_args(p, required=False)
+    return p
+
+
+def load_models(paths: list[str], dataset, device):
+    """NamedModels for ``paths``, checked against the dataset's class table."""
+    import sys
+
+    from caml_seg.errors import DataError
+    from caml_seg.models import load_checkpoint
+    from caml_seg.viz.cli import model_names
+    from caml_seg.viz.stream import NamedModel
+
+    models = []
+    for name, path in zip(model_names(paths), paths, strict=True):
+        model, info = load_checkpoint(path, device=device)
+        if info["num_classes"] != dataset.num_classes:
+            raise DataError(info["path"], f"predicts {info['num_classes']} classes, but {dataset.name} has "
+                                          f"{dataset.num_classes}: it was trained on another class table")
+        names = [c["name"] for c in info.get("classes") or []]
+        if names and names != dataset.class_names:
+            print(f"caml-seg predict: warning: {info['path']} was trained with classes {names}, "
+                  f"the dataset has {dataset.class_names}", file=sys.stderr)
+        models.append(NamedModel(name, model, info))
+    return models
+
+
+def run(args: argparse.Namespace) -> int:
+    from caml_seg.data.format import load_info
+    from caml_seg.errors import UsageError
+    from caml_seg.viz.cli import check_counts, run_stream, select_device
+
+    if not args.rerun and not args.strips:
+        raise UsageError("nothing to do: give --rerun save:PATH|serve|spawn and/or --strips DIR")
+    check_counts(args)
+    device = select_device(args.device)
+    models = load_models(args.checkpoints, load_info(args.data), device)
+    size = args.size
+    if size is None:
+        sizes = sorted({int(m.info["size"]) for m in models})
+        if len(sizes) > 1:
+            listed = ", ".join(f"{m.name} {m.info['size']}" for m in models)
+            raise UsageError(f"the models were trained at different sizes ({listed}): choose one with --size")
+        size = sizes[0]
+    return run_stream(args, dataset=args.data, models=models, size=size, device=device, title="predict")

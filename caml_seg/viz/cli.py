@@ -1,0 +1,130 @@
+"""What ``caml-seg view`` and ``caml-seg predict`` share: their Rerun and frame options, and the run.
+
+Nothing heavy is imported at module level (``caml-seg --help`` imports this)."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+from caml_seg.errors import UsageError
+
+RERUN_HELP = ("where the recording goes: save:PATH (an .rrd file), serve (web viewer, on --bind), "
+              "spawn (native viewer; needs a display)")
+
+
+def add_frame_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sequences", nargs="+", metavar="SEQ", help="sequences to show (default: all)")
+    p.add_argument("--every", type=int, default=1, metavar="K", help="show every K-th frame (default 1)")
+    p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames in all")
+    p.add_argument("--point-stride", type=int, default=2, metavar="P",
+                   help="back-project every P-th depth pixel per axis into the 3D scene; 0 = no points (default 2)")
+    p.add_argument("--strips", metavar="DIR", help="also write each frame's overlays as a PNG strip with a legend")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_rerun_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    g = p.add_argument_group("rerun")
+    g.add_argument("--rerun", metavar="TARGET", required=required, help=RERUN_HELP)
+    g.add_argument("--bind", default="127.0.0.1", metavar="ADDR",
+                   help="serve: address to listen on (default 127.0.0.1, this machine only; 0.0.0.0 = all)")
+    g.add_argument("--port", type=int, default=9876, help="serve: gRPC port the viewer connects to (default 9876)")
+    g.add_argument("--web-port", type=int, default=9090, help="serve: port of the web viewer page (default 9090)")
+    g.add_argument("--server-memory-limit", default="1GiB", metavar="SIZE",
+                   help="serve: data the server keeps for late viewers; older data is dropped (default 1GiB)")
+    g.add_argument("--no-wait", action="store_true",
+                   help="serve: exit once every frame is sent instead of serving until Ctrl-C")
+
+
+def check_counts(args) -> None:
+    if args.max_frames is not None and args.max_frames < 1:
+        raise UsageError(f"--max-frames must be at least 1, got {args.max_frames}")
+    if args.point_stride < 0:
+        raise UsageError(f"--point-stride must be 0 or more, got {args.point_stride}")
+    if getattr(args, "size", None) is not None and args.size < 8:
+        raise UsageError(f"--size must be at least 8 pixels, got {args.size}")
+
+
+def model_names(paths: list[str]) -> list[str]:
+    """Short, unique, entity-path-safe names: a run folder's name; ``run/teacher.pt`` →
+    ``run-teacher``; ``x.pt`` → ``x``."""
+    names = []
+    for raw in paths:
+        p = Path(raw).resolve()
+        if p.is_dir():
+            name = p.name
+        elif p.stem in ("student", "teacher", "last", "best"):
+            name = f"{p.parent.name}-{p.stem}"
+        else:
+            name = p.stem
+        name = re.sub(r"[^A-Za-z0-9_.-]+", "_", name) or "model"
+        base, k = name, 2
+        while name in names:
+            name = f"{base}-{k}"
+            k += 1
+        names.append(name)
+    return names
+
+
+def select_device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError(f"--device {name!r}: CUDA is not available")
+    return dev
+
+
+def run_stream(args, *, dataset: str, models=(), size: int | None = None, device="cpu", title: str) -> int:
+    """Open the sink, stream the frames, close; prints a summary. Shared by view and predict."""
+    import rerun as rr
+    from tqdm import tqdm
+
+    from caml_seg.data.format import DatasetReader
+    from caml_seg.viz.blueprint import APP_ID, default_blueprint
+    from caml_seg.viz.frames import count_frames, select_sequences
+    from caml_seg.viz.sinks import Sink, parse_target
+    from caml_seg.viz.stream import stream
+
+    check_counts(args)
+    reader = DatasetReader(dataset)
+    sequences = select_sequences(reader, args.sequences)
+    total = count_frames(reader, sequences, args.every, args.max_frames)
+    target = parse_target(args.rerun) if args.rerun else None
+
+    def say(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    sink = None
+    rec = rr.RecordingStream(APP_ID, default_enabled=target is not None)  # --strips alone: log nowhere
+    if target is not None:
+        agents = {a.role: a.name for a in reader.info.agents}
+        blueprint = default_blueprint(agents, [m.name for m in models])
+        sink = Sink(target, rec, blueprint, bind=args.bind, grpc_port=args.port, web_port=args.web_port,
+                    memory_limit=args.server_memory_limit, log=say)
+        rec.send_recording_name(f"{title}: {reader.info.name}")
+    try:
+        with tqdm(total=total, unit="frame", desc=title, disable=args.quiet or None, file=sys.stderr) as bar:
+            stats = stream(rec, reader, sequences, size=size, every=args.every, max_frames=args.max_frames,
+                           models=models, device=device, strips_dir=args.strips, point_stride=args.point_stride,
+                           progress=bar.update)
+    except BaseException:
+        if sink is not None:
+            sink.close(wait=False)
+        raise
+    per = 1000.0 / max(stats.frames, 1)
+    say(f"{stats.frames} frame(s) from {len(sequences)} sequence(s): load {stats.load_s * per:.1f} ms/frame, "
+        f"forward {stats.forward_s * per:.1f} ms/frame, logging {stats.log_s * per:.1f} ms/frame"
+        + (f", strips {stats.strips_s * per:.1f} ms/frame" if args.strips else ""))
+    for name, miou in stats.miou.items():
+        shown = "n/a (no labelled frames)" if miou != miou else f"{100 * miou:.2f}%"
+        print(f"{name}: mIoU {shown} over {stats.labeled} labelled frame(s)")
+    if args.strips:
+        say(f"strips: {args.strips}")
+    if sink is not None:
+        sink.close(wait=target.kind == "serve" and not args.no_wait)
+    return 0

@@ -1,0 +1,129 @@
+"""One small function per logged entity, in the manner of Rerun's own examples.
+
+The entity tree (``<role>`` is ``ground`` or ``aerial``, ``<model>`` a model's name)::
+
+    /                              AnnotationContext: the dataset's classes (+ 255 "ignore")
+    <role>/rgb                     Image
+    <role>/depth                   DepthImage (millimetres)
+    <role>/label                   SegmentationImage: ground truth
+    <role>/pred/<model>            SegmentationImage: a model's prediction (ground robot only)
+    <role>/error                   AnnotationContext: correct / wrong / unlabeled
+    <role>/error/<model>           SegmentationImage: where the prediction is wrong
+    world                          ViewCoordinates (right-handed, Z up)
+    world/<role>/camera            Transform3D: T_world_cam (camera → world)
+    world/<role>/camera/image      Pinhole: K and resolution, OpenCV axes (RDF)
+    world/<role>/points/rgb        Points3D: depth back-projected, coloured by the image
+    world/<role>/points/class      Points3D: the same points coloured by class
+    world/<role>/trajectory        LineStrips3D: the camera's path over the sequence
+    metrics/miou/<model>           Scalars: this frame's mIoU
+    metrics/miou_running/<model>   Scalars: mIoU accumulated over the frames so far
+    log                            TextLog: which sequence starts where
+
+Timelines: ``frame`` (a running count over everything logged) and ``time`` (the frames'
+reference time in seconds; each further sequence starts after the last).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun as rr
+
+from caml_seg.data.format import IGNORE_INDEX
+from caml_seg.viz.geometry import CORRECT, UNLABELED, WRONG, backproject
+
+FRAME_TIMELINE = "frame"
+TIME_TIMELINE = "time"
+ERROR_CLASSES = [(CORRECT, "correct", (0, 0, 0, 0)), (WRONG, "wrong", (255, 0, 64, 255)),
+                 (UNLABELED, "unlabeled", (90, 90, 90, 160))]
+
+
+def path(*parts: str) -> str:
+    return "/".join(parts)
+
+
+def set_frame_time(rec: rr.RecordingStream, frame_no: int, seconds: float) -> None:
+    rec.set_time(FRAME_TIMELINE, sequence=frame_no)
+    rec.set_time(TIME_TIMELINE, duration=seconds)
+
+
+# --------------------------------------------------------------------------- static
+
+
+def log_classes(rec: rr.RecordingStream, classes: list[dict]) -> None:
+    """The dataset's class table at the root, so every image and point cloud below uses it."""
+    table = [(int(c["id"]), str(c["name"]), tuple(int(x) for x in c["color"])) for c in classes]
+    table.append((IGNORE_INDEX, "ignore", (0, 0, 0, 0)))
+    rec.log("/", rr.AnnotationContext(table), static=True)
+
+
+def log_error_classes(rec: rr.RecordingStream, role: str) -> None:
+    rec.log(path(role, "error"), rr.AnnotationContext(ERROR_CLASSES), static=True)
+
+
+def log_world_axes(rec: rr.RecordingStream) -> None:
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+
+# --------------------------------------------------------------------------- 2D, per robot
+
+
+def log_rgb(rec: rr.RecordingStream, role: str, rgb: np.ndarray) -> None:
+    rec.log(path(role, "rgb"), rr.Image(rgb))
+
+
+def log_depth(rec: rr.RecordingStream, role: str, depth_mm: np.ndarray) -> None:
+    rec.log(path(role, "depth"), rr.DepthImage(depth_mm, meter=1000.0))
+
+
+def log_label(rec: rr.RecordingStream, role: str, label: np.ndarray) -> None:
+    rec.log(path(role, "label"), rr.SegmentationImage(label))
+
+
+def log_prediction(rec: rr.RecordingStream, role: str, model: str, pred: np.ndarray) -> None:
+    rec.log(path(role, "pred", model), rr.SegmentationImage(pred))
+
+
+def log_error(rec: rr.RecordingStream, role: str, model: str, error: np.ndarray) -> None:
+    rec.log(path(role, "error", model), rr.SegmentationImage(error))
+
+
+# --------------------------------------------------------------------------- 3D
+
+
+def log_camera(rec: rr.RecordingStream, role: str, K: np.ndarray, T_world_cam: np.ndarray,
+               resolution: tuple[int, int], image_plane_distance: float = 0.3) -> None:
+    """The camera's pose and its pinhole. Rerun's Pinhole default axes (RDF) are OpenCV's."""
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    rec.log(path("world", role, "camera"), rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+    rec.log(path("world", role, "camera", "image"),
+            rr.Pinhole(image_from_camera=K, resolution=list(resolution), camera_xyz=rr.ViewCoordinates.RDF,
+                       image_plane_distance=image_plane_distance))
+
+
+def log_points(rec: rr.RecordingStream, role: str, depth_m: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+               rgb: np.ndarray | None, classes: np.ndarray | None, stride: int = 2, radius_px: float = 1.5) -> None:
+    """The depth as a world-frame point cloud, once coloured by the image, once by class.
+
+    Radii are in screen pixels, so clouds read the same indoors (metres) and outdoors (tens).
+    """
+    radius = rr.components.Radius.ui_points(radius_px)
+    points, (v, u) = backproject(depth_m, K, T_world_cam, stride)
+    if rgb is not None:
+        rec.log(path("world", role, "points", "rgb"), rr.Points3D(points, colors=rgb[v, u], radii=radius))
+    if classes is not None:
+        rec.log(path("world", role, "points", "class"), rr.Points3D(points, class_ids=classes[v, u], radii=radius))
+
+
+def log_trajectory(rec: rr.RecordingStream, role: str, centers: np.ndarray) -> None:
+    rec.log(path("world", role, "trajectory"), rr.LineStrips3D([centers]))
+
+
+# --------------------------------------------------------------------------- metrics and notes
+
+
+def log_miou(rec: rr.RecordingStream, model: str, value: float, running: bool = False) -> None:
+    rec.log(path("metrics", "miou_running" if running else "miou", model), rr.Scalars(value))
+
+
+def log_sequence_start(rec: rr.RecordingStream, sequence: str, frames: int) -> None:
+    rec.log("log", rr.TextLog(f"sequence {sequence}: {frames} frame(s)", level=rr.TextLogLevel.INFO))
