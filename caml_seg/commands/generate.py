@@ -1,0 +1,80 @@
+"""``caml-seg generate``: synthetic indoor/outdoor two-robot datasets from sim_worlds (MuJoCo)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from caml_seg.errors import UsageError
+
+HELP = "generate a synthetic drone + ground-robot dataset in MuJoCo (indoor lab floor or outdoor house)"
+
+
+def register(subparsers):
+    p = subparsers.add_parser(
+        "generate",
+        help=HELP,
+        description=HELP + ". Deterministic for a given seed and settings, whatever --workers; "
+        "rerunning the same command resumes an interrupted run.",
+    )
+    p.add_argument("--world", choices=["indoor", "outdoor"], default="indoor", help="which world (default: indoor)")
+    p.add_argument("--frames", type=int, default=100, help="frames per sequence (default: 100)")
+    p.add_argument("--size", type=int, default=128, help="square image side in pixels (default: 128)")
+    p.add_argument("--seed", type=int, default=0, help="seed of layouts, looks, tours, noise and clocks (default: 0)")
+    p.add_argument("--out", required=True, help="output dataset folder")
+    p.add_argument("--sequences", type=int, default=1, help="number of sequences, each its own layout (default: 1)")
+    p.add_argument("--workers", type=int, default=1, help="processes; each writes whole sequences (default: 1)")
+    p.add_argument("--shard", default=None, metavar="I/N", help="write only sequences I::N (for batch systems)")
+    p.add_argument("--fps", type=float, default=5.0, help="frame rate of the reference clock (default: 5)")
+    p.add_argument("--noise", type=float, default=1.0, metavar="SEVERITY",
+                   help="ground-robot sensor noise severity: 0 = clean, 1 = default, 2 = twice as strong")
+    p.add_argument("--noise-json", default=None, metavar="JSON",
+                   help='noise parameters, e.g. \'{"depth": {"sigma_z2": 0.005}, "rgb": {"read_sigma": 3}}\'')
+    p.add_argument("--format", choices=["caml", "coped-bag"], default="caml",
+                   help="caml: the caml-seg dataset format; coped-bag: ROS1 bags in CoPeD's layout (default: caml)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.frames < 1 or args.sequences < 1 or args.workers < 1:
+        raise UsageError("--frames, --sequences and --workers must be at least 1")
+    if not 16 <= args.size <= 2048:
+        raise UsageError(f"--size {args.size} is outside 16..2048")
+    if args.fps <= 0 or args.noise < 0:
+        raise UsageError("--fps must be positive and --noise non-negative")
+    noise = {}
+    if args.noise_json:
+        try:
+            noise = json.loads(args.noise_json)
+        except json.JSONDecodeError as exc:
+            raise UsageError(f"--noise-json is not valid JSON ({exc})") from None
+        if not isinstance(noise, dict):
+            raise UsageError("--noise-json must be a JSON object")
+    noise = {**noise, "severity": args.noise}
+
+    import sim_worlds
+    from sim_worlds.noise import NoiseConfig
+    from sim_worlds.pipeline import parse_shard
+
+    try:
+        parse_shard(args.shard)
+        noise_cfg = NoiseConfig.from_dict(noise)
+    except (ValueError, TypeError) as exc:
+        raise UsageError(str(exc)) from None
+    kwargs = dict(world=args.world, frames=args.frames, size=args.size, seed=args.seed, sequences=args.sequences,
+                  workers=args.workers, progress=not args.no_progress, noise=noise_cfg, shard=args.shard, fps=args.fps)
+    if args.format == "caml":
+        out = sim_worlds.generate(args.out, **kwargs)
+        print(f"wrote {out}")
+        return 0
+    import tempfile
+    from pathlib import Path
+
+    from caml_seg.coped import export_bags
+
+    with tempfile.TemporaryDirectory(prefix="caml-generate-") as tmp:
+        data = sim_worlds.generate(Path(tmp) / "dataset", **kwargs)
+        export_bags(data, args.out)
+    print(f"wrote bags to {args.out}")
+    return 0

@@ -1,0 +1,120 @@
+"""Picture grid of both worlds: ground RGB (noisy, clean), depth (noisy, clean), labels, and the
+drone's RGB, depth and labels, a few frames per world.
+
+    python -m sim_worlds.gallery --out docs/sim_gallery.png
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+COLUMNS = ["ground RGB (noisy)", "ground RGB (clean)", "ground depth (noisy)", "ground depth (clean)", "ground labels",
+           "drone RGB", "drone depth", "drone labels"]
+
+
+def colorize_depth(mm: np.ndarray, max_m: float) -> np.ndarray:
+    import cv2
+
+    d = mm.astype(np.float32) / 1000.0
+    v = np.clip(d / max_m * 255, 0, 255).astype(np.uint8)
+    img = cv2.applyColorMap(255 - v, cv2.COLORMAP_TURBO)[..., ::-1].copy()
+    img[mm == 0] = 0
+    return img
+
+
+def colorize_labels(label: np.ndarray) -> np.ndarray:
+    from sim_worlds.classes import CLASSES
+
+    pal = np.zeros((256, 3), np.uint8)
+    for c in CLASSES:
+        pal[c["id"]] = c["color"]
+    return pal[label]
+
+
+def world_rows(world: str, seed: int, size: int, frames: list[int]) -> list[np.ndarray]:
+    from sim_worlds.pipeline import SequenceSim, Settings
+
+    s = Settings(world=world, frames=max(frames) + 1, size=size, seed=seed)
+    sim = SequenceSim(s, 0)
+    sim.kept = {k: np.ones_like(v) for k, v in sim.kept.items()}  # show both robots in every row
+    max_m = {"indoor": 8.0, "outdoor": 25.0}[world]
+    rows = []
+    try:
+        for i in frames:
+            f = sim.frame(i)
+            g, d = f["ground"], f["drone"]
+            tiles = [g["rgb"], g["clean_rgb"], colorize_depth(g["depth"], max_m), colorize_depth(g["clean_depth"], max_m),
+                     colorize_labels(g["label"]), d["rgb"], colorize_depth(d["depth"], max_m), colorize_labels(d["label"])]
+            sep = np.full((size, 2, 3), 255, np.uint8)
+            rows.append(np.concatenate([x for t in tiles for x in (t, sep)][:-1], 1))
+    finally:
+        sim.close()
+    return rows
+
+
+def legend(width: int) -> np.ndarray:
+    import cv2
+
+    from sim_worlds.classes import CLASSES
+
+    img = np.full((22, width, 3), 255, np.uint8)
+    x = 4
+    for c in CLASSES:
+        cv2.rectangle(img, (x, 5), (x + 12, 17), tuple(int(v) for v in c["color"]), -1)
+        cv2.putText(img, c["name"], (x + 15, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 20 + 8 * len(c["name"])
+    return img
+
+
+def header(width: int, size: int, title: str) -> np.ndarray:
+    import cv2
+
+    img = np.full((20, width, 3), 255, np.uint8)
+    cv2.putText(img, title, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
+def column_titles(width: int, size: int) -> np.ndarray:
+    import cv2
+
+    img = np.full((16, width, 3), 255, np.uint8)
+    for k, name in enumerate(COLUMNS):
+        cv2.putText(img, name, (k * (size + 2) + 3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
+def make_gallery(out: Path, size: int = 128, seeds=(0, 1), frames=(10, 60)) -> Path:
+    import cv2
+
+    blocks = []
+    for world in ("indoor", "outdoor"):
+        for seed in seeds:
+            rows = world_rows(world, seed, size, list(frames))
+            w = rows[0].shape[1]
+            blocks.append(header(w, size, f"{world}, seed {seed}, frames {', '.join(map(str, frames))}"))
+            for r in rows:
+                blocks += [r, np.full((2, w, 3), 255, np.uint8)]
+    w = blocks[0].shape[1]
+    img = np.concatenate([column_titles(w, size)] + blocks + [legend(w)], 0)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="docs/sim_gallery.png", help="PNG to write (default: %(default)s)")
+    p.add_argument("--size", type=int, default=128, help="image side in pixels (default: %(default)s)")
+    p.add_argument("--seeds", default="0,1", help="comma-separated world seeds (default: %(default)s)")
+    p.add_argument("--frames", default="10,60", help="comma-separated frame indices (default: %(default)s)")
+    a = p.parse_args(argv)
+    path = make_gallery(Path(a.out), a.size, [int(x) for x in a.seeds.split(",")], [int(x) for x in a.frames.split(",")])
+    print(f"wrote {path} ({path.stat().st_size // 1024} KB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

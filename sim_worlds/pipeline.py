@@ -1,0 +1,282 @@
+"""Dataset generation: worlds, robots, sensors and clocks written in the caml-seg format.
+
+One sequence = one world layout (its own seed) and one tour. Everything random is drawn from
+``SeedSequence(seed, spawn_key=(world, sequence, stream))``, so a sequence's bytes depend only
+on the seed and the settings, not on ``workers``, shards or where a resumed run restarted.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sim_worlds.classes import BACKGROUND_CLASS, CLASS_ID, WORLD_CLASSES, class_table
+from sim_worlds.clock import DEFAULT_CLOCKS, AgentClock
+from sim_worlds.noise import NoiseConfig
+from sim_worlds.robots import WORLD_ROBOTS, RobotConfig
+
+WORLDS = ("indoor", "outdoor")
+AGENTS = [
+    {"name": "ground", "role": "ground", "modalities": ["rgb", "depth"]},
+    {"name": "drone", "role": "aerial", "modalities": ["rgb", "depth"]},
+]
+_WORLD_KEY = {"indoor": 1, "outdoor": 2}
+_LAYOUT, _ROBOTS, _CLOCKS, _FRAME = 0, 1, 2, 3
+
+
+@dataclass
+class Settings:
+    world: str = "indoor"
+    frames: int = 100
+    size: int = 128
+    seed: int = 0
+    sequences: int = 1
+    fps: float = 5.0
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    robots: RobotConfig | None = None
+    clocks: dict = field(default_factory=lambda: dict(DEFAULT_CLOCKS))
+
+    def __post_init__(self):
+        if self.world not in WORLDS:
+            raise ValueError(f"unknown world {self.world!r}; choose one of {', '.join(WORLDS)}")
+        if self.frames < 1 or self.sequences < 1:
+            raise ValueError("frames and sequences must be at least 1")
+        if not 16 <= self.size <= 2048:
+            raise ValueError(f"size {self.size} is outside 16..2048 pixels")
+        if self.robots is None:
+            self.robots = WORLD_ROBOTS[self.world]
+
+    @property
+    def sequence_names(self) -> list[str]:
+        return [f"seq_{i:03d}" for i in range(self.sequences)]
+
+    def rng(self, sequence: int, stream: int, *more: int) -> np.random.Generator:
+        ss = np.random.SeedSequence(entropy=self.seed, spawn_key=(_WORLD_KEY[self.world], sequence, stream, *more))
+        return np.random.default_rng(ss)
+
+    def meta(self) -> dict:
+        return {
+            "generator": "sim_worlds",
+            "world": self.world,
+            "seed": self.seed,
+            "frames": self.frames,
+            "size": self.size,
+            "fps": self.fps,
+            "world_classes": WORLD_CLASSES[self.world],
+            "background_label": BACKGROUND_CLASS[self.world],
+            "noise": self.noise.as_dict(),
+            "robots": self.robots.as_dict(),
+            "clocks": {k: v.as_dict() for k, v in self.clocks.items()},
+            "depth": "planar z-depth, mm, 0 = invalid; clean depth = rendered depth, 0 where nothing was hit",
+        }
+
+
+def build_world(world: str, rng: np.random.Generator):
+    from sim_worlds.indoor import build_indoor
+    from sim_worlds.outdoor import build_outdoor
+
+    return build_indoor(rng) if world == "indoor" else build_outdoor(rng)
+
+
+class SequenceSim:
+    """One sequence's world, compiled model, trajectories and renderer."""
+
+    def __init__(self, settings: Settings, index: int):
+        from sim_worlds.mj import mujoco as mj
+        from sim_worlds.render import SceneRenderer, intrinsics
+        from sim_worlds.robots import plan_trajectories
+        from sim_worlds.scene import compile_scene
+
+        s = self.settings = settings
+        self.index = index
+        cfg = s.robots
+        self.scene = build_world(s.world, s.rng(index, _LAYOUT))
+        self.compiled = compile_scene(self.scene, s.size, CLASS_ID["other"], BACKGROUND_CLASS[s.world],
+                                      cfg.ground_fovy, cfg.drone_fovy, cfg.ground_cam_height)
+        self.traj = plan_trajectories(self.scene, cfg, s.rng(index, _ROBOTS), s.frames, 1.0 / s.fps)
+        self.data = mj.MjData(self.compiled.model)
+        self.renderer = SceneRenderer(self.compiled, s.size)
+        self.K = {"ground": intrinsics(cfg.ground_fovy, s.size, s.size), "drone": intrinsics(cfg.drone_fovy, s.size, s.size)}
+        self.times = np.arange(s.frames) / s.fps
+        crng = s.rng(index, _CLOCKS)
+        self.stamps, self.kept = {}, {}
+        for name in ("ground", "drone"):
+            clock: AgentClock = s.clocks[name]
+            self.stamps[name], self.kept[name] = clock.stamps(self.times, crng)
+        both_lost = ~self.kept["ground"] & ~self.kept["drone"]
+        self.kept["ground"] |= both_lost  # a frame keeps at least the ego robot
+        self.rgb_noise, self.depth_noise = s.noise.effective()
+
+    def render(self, i: int) -> dict:
+        """Clean renders of frame ``i`` for both robots: {agent: {rgb, depth, label, T_world_cam}}."""
+        from sim_worlds.render import camera_pose
+        from sim_worlds.robots import set_poses
+
+        c = self.compiled
+        set_poses(self.data, c, self.traj.ground[i], self.traj.drone[i])
+        out = {}
+        for name, cam in (("ground", c.ground_cam), ("drone", c.drone_cam)):
+            r = self.renderer.render(self.data, cam)
+            r["T_world_cam"] = camera_pose(self.data, cam)
+            out[name] = r
+        return out
+
+    def frame(self, i: int) -> dict:
+        """The agents entry of DatasetWriter.write_frame for frame ``i`` (noise applied)."""
+        from caml_seg.data.format import depth_to_mm
+
+        views = self.render(i)
+        nrng = self.settings.rng(self.index, _FRAME, i)
+        agents = {}
+        for name, v in views.items():
+            if not self.kept[name][i]:
+                continue
+            e = {"stamp": float(self.stamps[name][i]), "K": self.K[name], "T_world_cam": v["T_world_cam"],
+                 "label": v["label"]}
+            clean_mm = depth_to_mm(v["depth"])
+            if name == "ground":
+                e["rgb"] = self.rgb_noise.apply(v["rgb"], nrng)
+                e["depth"] = depth_to_mm(self.depth_noise.apply(v["depth"], nrng))
+                e["clean_rgb"] = v["rgb"]
+                e["clean_depth"] = clean_mm
+            else:
+                e["rgb"] = v["rgb"]
+                e["depth"] = clean_mm
+            agents[name] = e
+        return agents
+
+    def close(self):
+        self.renderer.close()
+
+
+def _writer(out: Path, s: Settings):
+    from caml_seg.data.format import DatasetWriter
+
+    return DatasetWriter(out, name=f"{s.world}-s{s.seed}", source="synthetic", classes=class_table(), agents=AGENTS,
+                         ego="ground", sequences=s.sequence_names, meta=s.meta())
+
+
+def write_sequence(out: Path, s: Settings, index: int, report=None) -> int:
+    """Write (or finish) sequence ``index``; returns the number of frames written now."""
+    w = _writer(out, s)
+    name = s.sequence_names[index]
+    done = w.done_indices(name)
+    if len(done) >= s.frames:
+        return 0
+    sim = SequenceSim(s, index)
+    n = 0
+    try:
+        for i in range(s.frames):
+            if i in done:
+                continue
+            w.write_frame(name, i, float(sim.times[i]), sim.frame(i))
+            n += 1
+            if report is not None:
+                report(1)
+    finally:
+        sim.close()
+    return n
+
+
+_QUEUE = None
+
+
+def _init_worker(queue):
+    global _QUEUE
+    _QUEUE = queue
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # one rasteriser thread per worker process
+
+
+def _worker(args):
+    out, s, index = args
+    return write_sequence(Path(out), s, index, report=lambda k: _QUEUE.put(k))
+
+
+def parse_shard(shard: str | None) -> tuple[int, int]:
+    if not shard:
+        return 0, 1
+    try:
+        i, n = (int(x) for x in shard.split("/"))
+    except ValueError:
+        raise ValueError(f"shard {shard!r} must look like i/n, e.g. 0/4") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"shard {shard!r}: need 0 <= i < n")
+    return i, n
+
+
+def generate(out_dir, world: str = "indoor", frames: int = 100, size: int = 128, seed: int = 0, sequences: int = 1,
+             workers: int = 1, progress: bool = True, noise: NoiseConfig | dict | None = None,
+             shard: str | None = None, fps: float = 5.0) -> Path:
+    """Generate (or resume) a synthetic two-robot dataset in ``out_dir``; returns its path.
+
+    Sequences ``i::n`` of ``shard="i/n"`` are written by this call, each by one process
+    (``workers`` processes in parallel). Rerunning with the same arguments resumes.
+    """
+    if not isinstance(noise, NoiseConfig):
+        noise = NoiseConfig.from_dict(noise)
+    s = Settings(world=world, frames=int(frames), size=int(size), seed=int(seed), sequences=int(sequences),
+                 fps=float(fps), noise=noise)
+    si, sn = parse_shard(shard)
+    if workers < 1:
+        raise ValueError("workers must be at least 1")
+    out = Path(out_dir)
+    w = _writer(out, s)  # creates dataset.json, or checks that the settings match the existing one
+    todo = [i for i in range(si, s.sequences, sn)]
+    remaining = sum(s.frames - len(w.done_indices(s.sequence_names[i])) for i in todo)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=remaining, unit="frame", desc=f"generate {world}", dynamic_ncols=True)
+    try:
+        if workers == 1 or len(todo) <= 1:
+            for i in todo:
+                write_sequence(out, s, i, report=bar.update if bar else None)
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            queue = ctx.Queue()
+            with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(queue,)) as pool:
+                res = pool.map_async(_worker, [(str(out), s, i) for i in todo], chunksize=1)
+                while not res.ready() or not queue.empty():
+                    try:
+                        k = queue.get(timeout=0.2)
+                    except Exception:  # queue.Empty
+                        continue
+                    if bar:
+                        bar.update(k)
+                res.get()
+    finally:
+        if bar:
+            bar.close()
+    return out
+
+
+def sequence_fps(settings: Settings, index: int, frames: int, render_only: bool) -> tuple[int, float]:
+    """Time ``frames`` frames of one sequence: rendering only, or the full frame (noise+encode+write)
+    into a scratch folder. Returns (frames, seconds) excluding scene construction."""
+    import tempfile
+
+    sim = SequenceSim(settings, index)
+    try:
+        if render_only:
+            t = time.perf_counter()
+            for i in range(frames):
+                sim.render(i % settings.frames)
+            return frames, time.perf_counter() - t
+        with tempfile.TemporaryDirectory() as tmp:
+            w = _writer(Path(tmp), settings)
+            name = settings.sequence_names[index]
+            t = time.perf_counter()
+            for i in range(frames):
+                w.write_frame(name, i, float(sim.times[i % settings.frames]), sim.frame(i % settings.frames))
+            return frames, time.perf_counter() - t
+    finally:
+        sim.close()
+
+
