@@ -1,0 +1,400 @@
+"""Rerun recordings of `caml-seg view` / `predict`, checked by reading the saved .rrd back with
+rerun's own reader, against truths computed here from the dataset files and the geometry."""
+
+from __future__ import annotations
+
+import socket
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pytest
+import rerun as rr
+import torch
+from rerun.chunk import RrdReader
+
+from caml_seg.cli import main
+from caml_seg.data import DatasetWriter
+from caml_seg.data.torch_dataset import SegmentationDataset, collate
+from caml_seg.models import build_model, save_checkpoint
+
+CLASSES = [{"id": 0, "name": "floor", "color": [128, 64, 128]},
+           {"id": 1, "name": "wall", "color": [70, 70, 70]},
+           {"id": 2, "name": "box", "color": [250, 170, 30]}]
+AGENTS = [{"name": "ground", "role": "ground", "modalities": ["rgb", "depth"]},
+          {"name": "drone", "role": "aerial", "modalities": ["rgb", "depth"]}]
+SEQS = ["seq_000", "seq_001"]
+FRAMES = 3
+G_SIZE = (64, 64)  # ground (W, H)
+D_SIZE = (48, 40)  # drone (W, H): not square, to catch resizing / intrinsics mistakes
+G_DEPTH, D_DEPTH, D_HEIGHT = 2.0, 5.0, 5.0
+# camera → world rotations (columns: the camera's x right, y down, z forward in world axes, Z up)
+R_FORWARD = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # ground robot looks along +x
+R_DOWN = np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], float)  # drone looks straight down
+
+
+def intrinsics(w, h):
+    return np.array([[w / 2, 0, (w - 1) / 2], [0, w / 2, (h - 1) / 2], [0, 0, 1]])
+
+
+def pose(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def ground_pose(i):
+    return pose(R_FORWARD, [0.5 * i, 0.0, 0.3])
+
+
+def drone_pose(i):
+    return pose(R_DOWN, [0.5 * i, 0.0, D_HEIGHT])
+
+
+def label_image(w, h, shift):
+    lab = np.zeros((h, w), np.uint8)
+    lab[:, w // 2 + shift:] = 1
+    lab[h // 4:h // 2, :w // 4] = 2
+    lab[0, :] = 255
+    return lab
+
+
+def write_dataset(root):
+    w = DatasetWriter(root, name="viz-test", source="synthetic", classes=CLASSES, agents=AGENTS,
+                      ego="ground", sequences=SEQS)
+    rng = np.random.default_rng(0)
+    for s, seq in enumerate(SEQS):
+        for i in range(FRAMES):
+            gw, gh = G_SIZE
+            gdepth = np.full((gh, gw), int(G_DEPTH * 1000), np.uint16)
+            gdepth[:8, :8] = 0  # a hole: no points there
+            ground = {"stamp": 0.1 * i, "K": intrinsics(gw, gh), "T_world_cam": ground_pose(i),
+                      "rgb": rng.integers(0, 256, (gh, gw, 3), dtype=np.uint8), "depth": gdepth}
+            if not (s == 1 and i == 2):  # one unlabeled ego frame
+                ground["label"] = label_image(gw, gh, i)
+            dw, dh = D_SIZE
+            drone = {"stamp": 0.1 * i + 0.01, "K": intrinsics(dw, dh), "T_world_cam": drone_pose(i),
+                     "rgb": rng.integers(0, 256, (dh, dw, 3), dtype=np.uint8),
+                     "depth": np.full((dh, dw), int(D_DEPTH * 1000), np.uint16), "label": label_image(dw, dh, 0)}
+            w.write_frame(seq, i, 0.1 * i, {"ground": ground, "drone": drone})
+
+
+def write_checkpoint(path, variant, size=64):
+    torch.manual_seed(0)
+    m = build_model(variant, "student", len(CLASSES))
+    save_checkpoint({"build": m.build_args, "inputs": [list(x) for x in m.inputs], "classes": CLASSES,
+                     "size": size, "epoch": 1, "val_miou": None, "state_dict": m.state_dict()}, path)
+
+
+# --------------------------------------------------------------------------- reading .rrd back
+
+
+def read_rrd(path):
+    """entity path → rows sorted by frame, each {"frame", "time" (ns), component: value};
+    static entities → one row. Only rerun's reader and pyarrow are used."""
+    rows: dict[str, list[dict]] = {}
+    for chunk in RrdReader(path).stream():
+        rb = chunk.to_record_batch()
+        for i in range(rb.num_rows):
+            row = {}
+            for f, col in zip(rb.schema, rb.columns, strict=True):
+                if f.name in ("log_time",) or "RowId" in f.name:
+                    continue
+                v = col[i]
+                row[f.name] = v.cast(pa.int64()).as_py() if pa.types.is_duration(f.type) else v.as_py()
+            rows.setdefault(chunk.entity_path, []).append(row)
+    return {k: sorted(v, key=lambda r: r.get("frame", -1)) for k, v in rows.items()}
+
+
+def image_of(row, component, dtype=np.uint8):
+    fmt = row[f"{component}:format"][0]
+    buf = np.asarray(row[f"{component}:buffer"][0], np.uint8).view(dtype)
+    img = buf.reshape(fmt["height"], fmt["width"], -1)
+    return (img[..., 0] if img.shape[2] == 1 else img), fmt
+
+
+def rgba(color):
+    r, g, b, *a = color
+    return (r << 24) | (g << 16) | (b << 8) | (a[0] if a else 255)
+
+
+def reference_miou(pred, label, k):
+    valid = label != 255
+    ious = []
+    for c in range(k):
+        p, g = (pred == c) & valid, (label == c) & valid
+        union = (p | g).sum()
+        if union:
+            ious.append((p & g).sum() / union)
+    return float(np.mean(ious))
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    rr.set_strict_mode(True)
+    root = tmp_path_factory.mktemp("viz")
+    write_dataset(root / "ds")
+    write_checkpoint(root / "fcn.pt", "fcn")
+    write_checkpoint(root / "caml.pt", "caml")
+    return root
+
+
+@pytest.fixture(scope="module")
+def predicted(world):
+    rrd = world / "predict.rrd"
+    rc = main(["predict", str(world / "fcn.pt"), str(world / "caml.pt"), "--data", str(world / "ds"),
+               "--rerun", f"save:{rrd}", "--strips", str(world / "strips"), "--point-stride", "1", "--quiet"])
+    assert rc == 0
+    return rrd, read_rrd(rrd)
+
+
+@pytest.fixture(scope="module")
+def viewed(world):
+    rrd = world / "view.rrd"
+    assert main(["view", str(world / "ds"), "--rerun", f"save:{rrd}", "--quiet"]) == 0
+    return rrd, read_rrd(rrd)
+
+
+# --------------------------------------------------------------------------- predict
+
+
+def test_predict_recording_has_every_entity(predicted):
+    _, rows = predicted
+    expected = ["/", "/world", "/ground/error", "/log"]
+    for role in ("ground", "aerial"):
+        expected += [f"/{role}/rgb", f"/{role}/depth", f"/{role}/label", f"/world/{role}/camera",
+                     f"/world/{role}/camera/image", f"/world/{role}/points/rgb", f"/world/{role}/points/class",
+                     f"/world/{role}/trajectory"]
+    for m in ("fcn", "caml"):
+        expected += [f"/ground/pred/{m}", f"/ground/error/{m}", f"/metrics/miou/{m}", f"/metrics/miou_running/{m}"]
+    missing = [e for e in expected if e not in rows]
+    assert not missing, f"missing entities {missing}; have {sorted(rows)}"
+    n = len(SEQS) * FRAMES
+    for e in ("/ground/rgb", "/aerial/depth", "/ground/pred/fcn", "/world/aerial/camera", "/world/ground/points/class"):
+        assert [r["frame"] for r in rows[e]] == list(range(n)), e
+    # the unlabeled ego frame has a prediction but no error map and no mIoU point
+    assert len(rows["/ground/pred/caml"]) == n
+    assert [r["frame"] for r in rows["/ground/error/caml"]] == [f for f in range(n) if f != n - 1]
+    assert len(rows["/metrics/miou/fcn"]) == n - 1
+    assert len(rows["/world/ground/trajectory"]) == len(SEQS)
+
+
+def test_timelines(predicted):
+    _, rows = predicted
+    rgb = rows["/ground/rgb"]
+    assert all({"frame", "time"} <= r.keys() for r in rgb)
+    # seconds within a sequence, then the next sequence 1 s after the last frame of the previous
+    expected = [0.0, 0.1, 0.2, 1.2, 1.3, 1.4]
+    assert [r["time"] / 1e9 for r in rgb] == pytest.approx(expected)
+    chunks = list(RrdReader(predicted[0]).stream())
+    names = {n for c in chunks for n in c.timeline_names}
+    assert {"frame", "time"} <= names
+
+
+def test_annotation_context_has_class_names_and_colours(predicted):
+    _, rows = predicted
+    ctx = rows["/"][0]["AnnotationContext:context"][0]
+    got = {c["class_id"]: c["class_description"]["info"] for c in ctx}
+    for c in CLASSES:
+        assert got[c["id"]]["label"] == c["name"]
+        assert got[c["id"]]["color"] == rgba(c["color"])
+    assert got[255]["label"] == "ignore"
+    errors = {c["class_description"]["info"]["label"] for c in rows["/ground/error"][0]["AnnotationContext:context"][0]}
+    assert errors == {"correct", "wrong", "unlabeled"}
+
+
+def test_predictions_match_the_models_and_miou_matches_the_labels(predicted, world):
+    """Predictions read back equal the models run on the training Dataset's batches; per-frame
+    mIoU read back equals mIoU recomputed here from the label PNGs on disk."""
+    _, rows = predicted
+    ds = SegmentationDataset(world / "ds", size=64, labeled_only=False)
+    from caml_seg.models import load_checkpoint
+
+    models = {m: load_checkpoint(world / f"{m}.pt")[0] for m in ("fcn", "caml")}
+    for m, model in models.items():
+        miou = {r["frame"]: r["Scalars:scalars"][0] for r in rows["/metrics/miou/fcn" if m == "fcn" else "/metrics/miou/caml"]}
+        for f in range(len(ds)):
+            batch = collate([ds[f]])
+            with torch.inference_mode():
+                want = model(batch["inputs"], batch["present"]).argmax(1)[0].numpy()
+            got, fmt = image_of(rows[f"/ground/pred/{m}"][f], "SegmentationImage")
+            assert (fmt["width"], fmt["height"]) == (64, 64)
+            np.testing.assert_array_equal(got, want)
+            seq, i = divmod(f, FRAMES)
+            path = world / "ds" / SEQS[seq] / "ground" / "label" / f"{i:06d}.png"
+            if not path.exists():
+                assert f not in miou
+                continue
+            label = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            assert miou[f] == pytest.approx(reference_miou(got, label, len(CLASSES)))
+            err, _ = image_of(rows[f"/ground/error/{m}"][[r["frame"] for r in rows[f"/ground/error/{m}"]].index(f)],
+                              "SegmentationImage")
+            np.testing.assert_array_equal(err == 1, (got != label) & (label != 255))
+            np.testing.assert_array_equal(err == 2, label == 255)
+
+
+def test_cameras_points_and_trajectories_are_in_the_world_frame(predicted):
+    _, rows = predicted
+    for f in range(len(SEQS) * FRAMES):
+        i = f % FRAMES
+        for role, T, (w, h) in (("ground", ground_pose(i), G_SIZE), ("aerial", drone_pose(i), (64, 64))):
+            cam = rows[f"/world/{role}/camera"][f]
+            np.testing.assert_allclose(cam["Transform3D:translation"][0], T[:3, 3], atol=1e-6)
+            # rerun stores 3x3 matrices column-major
+            np.testing.assert_allclose(np.reshape(cam["Transform3D:mat3x3"][0], (3, 3)).T, T[:3, :3], atol=1e-6)
+            pin = rows[f"/world/{role}/camera/image"][f]
+            assert pin["Pinhole:resolution"][0] == [w, h]
+        ground_pts = np.asarray(rows["/world/ground/points/rgb"][f]["Points3D:positions"])
+        drone_pts = np.asarray(rows["/world/aerial/points/class"][f]["Points3D:positions"])
+        # the ground robot faces a wall 2 m ahead (+x); the drone, 5 m up, sees the floor (z = 0)
+        np.testing.assert_allclose(ground_pts[:, 0], 0.5 * i + G_DEPTH, atol=1e-4)
+        np.testing.assert_allclose(drone_pts[:, 2], 0.0, atol=1e-4)
+        # every valid depth pixel is a point, the 8x8 hole is not (stride 1)
+        assert len(ground_pts) == 64 * 64 - 64
+        assert len(drone_pts) == 64 * 64
+        # the drone's footprint: at 64x64, fx = 32, fy = 38.4, centre 31.5, seen from 5 m up
+        np.testing.assert_allclose(drone_pts[:, 0].min(), 0.5 * i - 31.5 * D_DEPTH / 32, atol=1e-4)
+        np.testing.assert_allclose(drone_pts[:, 1].max(), 31.5 * D_DEPTH / 38.4, atol=1e-4)
+    for role, poses in (("ground", ground_pose), ("aerial", drone_pose)):
+        strip = np.asarray(rows[f"/world/{role}/trajectory"][0]["LineStrips3D:strips"][0])
+        np.testing.assert_allclose(strip, [poses(i)[:3, 3] for i in range(FRAMES)], atol=1e-6)
+
+
+def test_pinhole_intrinsics_are_scaled_with_the_images(predicted):
+    _, rows = predicted
+    # drone: 48x40 native, shown at 64x64: fx scaled by 64/48, fy by 64/40, centre at the middle
+    K = np.reshape(rows["/world/aerial/camera/image"][0]["Pinhole:image_from_camera"][0], (3, 3)).T
+    np.testing.assert_allclose(K, [[24 * 64 / 48, 0, 31.5], [0, 24 * 64 / 40, 31.5], [0, 0, 1]], atol=1e-5)
+    img, fmt = image_of(rows["/aerial/rgb"][0], "Image")
+    assert img.shape == (64, 64, 3)
+
+
+def test_blueprint_lays_out_every_view(predicted):
+    path, _ = predicted
+    reader = RrdReader(path)
+    assert reader.blueprints(), "no blueprint in the recording"
+    names = set()
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            names.update(v[0] for v in rb.column("ViewBlueprint:display_name").to_pylist() if v)
+    for want in ("ground · rgb", "aerial (drone) · depth", "ground · ground truth", "prediction · fcn",
+                 "prediction · caml", "error · caml", "3D · image colours", "3D · class colours", "mIoU"):
+        assert want in names, f"{want!r} not among the blueprint's views {sorted(names)}"
+
+
+# --------------------------------------------------------------------------- view
+
+
+def test_view_shows_native_images_and_no_predictions(viewed):
+    _, rows = viewed
+    assert not any(p.startswith(("/metrics", "/ground/pred", "/ground/error")) for p in rows)
+    img, fmt = image_of(rows["/aerial/rgb"][0], "Image")
+    assert img.shape == (D_SIZE[1], D_SIZE[0], 3)
+    depth, fmt = image_of(rows["/aerial/depth"][0], "DepthImage", np.uint16)
+    assert depth.shape == (D_SIZE[1], D_SIZE[0]) and (depth == D_DEPTH * 1000).all()
+    assert rows["/aerial/depth"][0]["DepthImage:meter"][0] == 1000.0
+    K = np.reshape(rows["/world/aerial/camera/image"][0]["Pinhole:image_from_camera"][0], (3, 3)).T
+    np.testing.assert_allclose(K, intrinsics(*D_SIZE), atol=1e-6)
+    ctx = rows["/"][0]["AnnotationContext:context"][0]
+    assert [c["class_description"]["info"]["label"] for c in ctx][:3] == [c["name"] for c in CLASSES]
+    # points coloured by class use the drone's own labels
+    ids = np.asarray(rows["/world/aerial/points/class"][0]["Points3D:class_ids"])
+    assert set(ids.tolist()) <= {0, 1, 2, 255} and len(ids) == (D_SIZE[0] // 2) * (D_SIZE[1] // 2)
+
+
+def test_view_matches_the_files_on_disk(viewed, world):
+    _, rows = viewed
+    rgb = cv2.cvtColor(cv2.imread(str(world / "ds" / "seq_001" / "drone" / "rgb" / "000001.png")), cv2.COLOR_BGR2RGB)
+    got, _ = image_of(rows["/aerial/rgb"][FRAMES + 1], "Image")
+    np.testing.assert_array_equal(got, rgb)
+
+
+def test_recording_is_streamed_to_disk_while_logging(world, tmp_path):
+    """Frames reach the file as they are logged, not at the end."""
+    from caml_seg.data.format import DatasetReader
+    from caml_seg.viz.blueprint import default_blueprint
+    from caml_seg.viz.sinks import Sink, parse_target
+    from caml_seg.viz.stream import stream
+
+    rrd = tmp_path / "s.rrd"
+    rec = rr.RecordingStream("caml-seg")
+    sink = Sink(parse_target(f"save:{rrd}"), rec, default_blueprint({"ground": "ground"}), log=lambda m: None)
+    sizes = []
+
+    def progress(_):
+        rec.flush()
+        sizes.append(rrd.stat().st_size)
+
+    reader = DatasetReader(world / "ds")
+    stats = stream(rec, reader, reader.sequences, progress=progress)
+    sink.close()
+    assert stats.frames == len(SEQS) * FRAMES
+    assert all(b > a for a, b in zip(sizes, sizes[1:], strict=False)), sizes
+
+
+# --------------------------------------------------------------------------- sinks and bad input
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def listening(port):
+    """Local addresses (hex ip) listening on ``port``, from the kernel's own table."""
+    out = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as f:
+            for line in f.readlines()[1:]:
+                local, state = line.split()[1], line.split()[3]
+                ip, p = local.rsplit(":", 1)
+                if state == "0A" and int(p, 16) == port:
+                    out.add(ip)
+    return out
+
+
+def test_serve_listens_on_localhost_only(world):
+    from caml_seg.viz.sinks import RerunServer
+
+    grpc, web = free_port(), free_port()
+    server = RerunServer(bind="127.0.0.1", grpc_port=grpc, web_port=web)
+    try:
+        assert listening(grpc) == {"0100007F"}  # 127.0.0.1, and no 0.0.0.0 / ::
+        assert listening(web) == {"0100007F"}
+        assert main(["view", str(world / "ds"), "--rerun", "serve", "--port", str(free_port()),
+                     "--web-port", str(free_port()), "--no-wait", "--max-frames", "2", "--quiet"]) == 0
+    finally:
+        server.stop()
+    assert server.proc.returncode is not None
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["view", "{ds}", "--rerun", "nowhere"], "expected save:PATH"),
+    (["view", "{ds}", "--rerun", "save:/no/such/folder/x.rrd"], "does not exist"),
+    (["view", "{ds}"], "nothing to do"),
+    (["view", "{root}/missing", "--rerun", "save:{root}/m.rrd"], "does not exist"),
+    (["view", "{ds}", "--rerun", "save:{root}/x.rrd", "--sequences", "seq_999"], "seq_999"),
+    (["view", "{ds}", "--rerun", "save:{root}/x.rrd", "--max-frames", "0"], "--max-frames"),
+    (["predict", "{root}/nope.pt", "--data", "{ds}", "--rerun", "save:{root}/x.rrd"], "checkpoint not found"),
+    (["predict", "{root}/k5.pt", "--data", "{ds}", "--rerun", "save:{root}/x.rrd"], "5 classes"),
+    (["predict", "{root}/fcn.pt", "{root}/s32.pt", "--data", "{ds}", "--rerun", "save:{root}/x.rrd"], "--size"),
+    (["view", "{ds}", "--rerun", "spawn"], "display"),
+])
+def test_bad_input_exits_2_with_a_message(world, capsys, monkeypatch, argv, needle):
+    if not (world / "k5.pt").exists():
+        torch.manual_seed(0)
+        m = build_model("fcn", "student", 5)
+        save_checkpoint({"build": m.build_args, "inputs": [list(x) for x in m.inputs], "classes": [],
+                         "size": 64, "state_dict": m.state_dict()}, world / "k5.pt")
+        write_checkpoint(world / "s32.pt", "fcn", size=32)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    args = [a.format(ds=world / "ds", root=world) for a in argv] + ["--quiet"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
