@@ -1,0 +1,161 @@
+"""Image payloads of CoPeD's sensor_msgs/CompressedImage messages, both ways.
+
+- Colour: JPEG (or PNG) as ``compressed_image_transport`` writes it (``format`` like
+  ``"rgb8; jpeg compressed bgr8"``). Decoded to RGB, re-encoded as the dataset's PNG.
+- Depth: ``compressed_depth_image_transport`` form when ``format`` contains ``compressedDepth``: a
+  12-byte ``ConfigHeader`` (int32 format, float32 depthParam[2]) then a PNG. For ``16UC1`` the PNG
+  holds millimetres and goes to disk byte for byte (after a structural check: PNG chunk CRCs,
+  16-bit grey, IEND); for ``32FC1`` it holds quantised inverse depth, ``depth = a / (v − b)``, which
+  is converted to millimetres. Any other ``format`` is taken as a plain 16-bit PNG.
+
+Problems with one message raise :class:`CorruptImage`, which the importer counts as a skip.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import cv2
+import numpy as np
+
+from caml_seg.data.format import depth_to_mm
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+JPEG_SOI = b"\xff\xd8"
+JPEG_EOI = b"\xff\xd9"
+#: compressed_depth_image_transport's ConfigHeader: enum compressionFormat, float depthParam[2].
+DEPTH_HEADER = struct.Struct("<iff")
+#: ``compressionFormat`` value that ROS writes (INV_DEPTH) for both 16UC1 and 32FC1 depth.
+INV_DEPTH = 0
+#: what the exporter (and ROS1 compressed_image_transport for an rgb8 camera) puts in ``format``.
+COLOR_FORMAT = "rgb8; jpeg compressed bgr8"
+DEPTH_FORMAT = "16UC1; compressedDepth"
+
+try:  # fpng writes the same PNG 5-10x faster than libpng at level 1 (files ~20 % larger)
+    import fpng as _fpng
+except ImportError:  # pragma: no cover - depends on the environment
+    _fpng = None
+
+#: PNG encoders available here, fastest first.
+PNG_ENCODERS = ("fpng", "cv2") if _fpng is not None else ("cv2",)
+
+
+class CorruptImage(Exception):
+    """One image message that cannot be used; ``reason`` says why."""
+
+
+# --------------------------------------------------------------------------- colour
+
+
+def decode_color(data: bytes | memoryview | np.ndarray) -> np.ndarray:
+    """BGR uint8 (H, W, 3) of a JPEG or PNG colour payload; CorruptImage if it is not complete."""
+    buf = data if isinstance(data, bytes) else bytes(data)
+    if buf[:2] == JPEG_SOI:
+        # libjpeg returns a grey-padded image for a truncated file: the end marker is the check.
+        if JPEG_EOI not in buf[-8:]:
+            raise CorruptImage("JPEG is truncated (no end-of-image marker)")
+    elif buf[:8] == PNG_SIGNATURE:
+        png_info(buf)
+    else:
+        raise CorruptImage(f"neither JPEG nor PNG (starts with {buf[:4].hex() or 'nothing'})")
+    img = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise CorruptImage("image data does not decode")
+    return img
+
+
+def encode_rgb_png_from_bgr(bgr: np.ndarray, encoder: str = PNG_ENCODERS[0]) -> bytes:
+    """PNG bytes of an RGB image given as OpenCV BGR, by ``encoder`` ('fpng' or 'cv2', level 1
+    like caml_seg.data.format.encode_png). Both decode to the same pixels."""
+    if encoder == "fpng":
+        if _fpng is None:
+            raise ValueError("the fpng encoder is not installed (pip install fpng)")
+        return _fpng.from_ndarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    if encoder != "cv2":
+        raise ValueError(f"unknown PNG encoder {encoder!r}; available: {list(PNG_ENCODERS)}")
+    ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+# --------------------------------------------------------------------------- PNG structure
+
+
+def png_info(data: bytes) -> tuple[int, int, int, int, int]:
+    """``(width, height, bit_depth, colour_type, end)`` of a PNG after checking every chunk's CRC and
+    that it has an IEND chunk, which ends at byte ``end``; CorruptImage otherwise. Cheaper than decoding, and catches truncation and
+    bit errors, which is what a damaged bag message shows."""
+    if data[:8] != PNG_SIGNATURE:
+        raise CorruptImage("not a PNG (bad signature)")
+    pos, n = 8, len(data)
+    ihdr = None
+    while True:
+        if pos + 8 > n:
+            raise CorruptImage("PNG is truncated (no IEND chunk)")
+        length, ctype = struct.unpack_from(">I4s", data, pos)
+        end = pos + 12 + length
+        if end > n:
+            raise CorruptImage(f"PNG is truncated inside a {ctype!r} chunk")
+        crc = struct.unpack_from(">I", data, end - 4)[0]
+        if zlib.crc32(data[pos + 4 : end - 4]) != crc:
+            raise CorruptImage(f"PNG {ctype.decode('latin-1')} chunk fails its CRC check")
+        if ihdr is None:
+            if ctype != b"IHDR" or length != 13:
+                raise CorruptImage("PNG does not start with an IHDR chunk")
+            ihdr = struct.unpack_from(">IIBB", data, pos + 8)
+        if ctype == b"IEND":
+            return (*ihdr, end)
+        pos = end
+
+
+# --------------------------------------------------------------------------- depth
+
+
+def depth_png(fmt: str, data: bytes | memoryview | np.ndarray) -> tuple[bytes, int, int]:
+    """``(png, width, height)``: a uint16 millimetre PNG for the dataset from a depth message."""
+    buf = data if isinstance(data, bytes) else bytes(data)
+    encoding = fmt.split(";")[0].strip().lower()
+    if "compresseddepth" in fmt.lower():
+        if len(buf) < DEPTH_HEADER.size + 8:
+            raise CorruptImage(f"compressedDepth payload of {len(buf)} bytes is shorter than its header")
+        _, quant_a, quant_b = DEPTH_HEADER.unpack_from(buf)
+        png = buf[DEPTH_HEADER.size :]
+        if encoding == "32fc1":
+            return _inverse_depth_to_mm(png, quant_a, quant_b)
+    else:
+        png = buf
+    width, height, bit_depth, colour_type, end = png_info(png)
+    if bit_depth != 16 or colour_type != 0:
+        raise CorruptImage(f"depth PNG is {bit_depth}-bit with colour type {colour_type}; expected 16-bit grey")
+    return png[:end], width, height
+
+
+def _inverse_depth_to_mm(png: bytes, quant_a: float, quant_b: float) -> tuple[bytes, int, int]:
+    png_info(png)
+    inv = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    if inv is None or inv.dtype != np.uint16 or inv.ndim != 2:
+        raise CorruptImage("32FC1 compressedDepth PNG is not 16-bit single channel")
+    depth = np.zeros(inv.shape, dtype=np.float64)
+    valid = inv != 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth[valid] = quant_a / (inv[valid].astype(np.float64) - quant_b)
+    mm = depth_to_mm(depth)
+    ok, out = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise CorruptImage("could not re-encode converted depth")
+    return out.tobytes(), mm.shape[1], mm.shape[0]
+
+
+def compressed_depth_payload(png_mm: bytes) -> bytes:
+    """``data`` of a ``16UC1; compressedDepth`` message holding a uint16 millimetre PNG."""
+    return DEPTH_HEADER.pack(INV_DEPTH, 0.0, 0.0) + png_mm
