@@ -190,6 +190,14 @@ def build_outdoor(rng: np.random.Generator) -> Scene:
         bx, by_ = h["door"]
         assets.bin_(scene, rng, bx + 1.8, ry + rw + 1.2, 0.04)
         assets.mailbox(scene, rng, bx - 1.4, ry + rw + 1.4, 0.0, 0.04)
+    # clutter where the robot goes: bins, crates and boxes beside the places it visits
+    for gx, gy in list(scene.goals):
+        a = rng.uniform(0, 2 * math.pi)
+        ox, oy = gx + 1.6 * math.cos(a), gy + 1.6 * math.sin(a)
+        if rng.random() < 0.5:
+            assets.bin_(scene, rng, ox, oy, 0.0)
+        else:
+            assets.crate(scene, rng, ox, oy, rng.uniform(0, math.pi), "timber")
     for lx in np.arange(-18.0, 19.0, rng.uniform(11, 14)):
         assets.lamp_post(scene, rng, float(lx), ry - rw - 1.5, 0.08)
     # trees: some near the houses, more in the outskirts

@@ -32,7 +32,14 @@ class Occupancy:
         occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = 1
         self.clearance = cv2.distanceTransform((1 - occ).astype(np.uint8), cv2.DIST_L2, 5) * RES  # metres to nearest obstacle
         self.radius = robot_radius
-        self.free = self.clearance > robot_radius
+        free = (self.clearance > robot_radius).astype(np.uint8)
+        # keep the largest connected free region: a room whose doorway is blocked is not toured
+        n, comp = cv2.connectedComponents(free, connectivity=8)
+        if n > 1:
+            sizes = np.bincount(comp.ravel())
+            sizes[0] = 0
+            free = comp == int(np.argmax(sizes))
+        self.free = free.astype(bool)
 
     def cell(self, x, y):
         return int(round((y - self.y0) / RES)), int(round((x - self.x0) / RES))

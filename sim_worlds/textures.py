@@ -52,6 +52,7 @@ def grass(rng, base, size=256) -> np.ndarray:
 def tiles(rng, base, grout, n=4, size=128, variation=0.08) -> np.ndarray:
     """Square floor tiles with per-tile shade and grout lines."""
     cell = size // n
+    size = cell * n
     shade = 1 + rng.uniform(-variation, variation, (n, n)).astype(np.float32)
     shade = np.kron(shade, np.ones((cell, cell), np.float32))
     n_img = value_noise(rng, size, (8, 16, 32))
