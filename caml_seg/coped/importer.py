@@ -540,6 +540,11 @@ def import_coped(opts: ImportOptions, log: Callable[[str], None] = print) -> Imp
     if opts.png_encoder not in PNG_ENCODERS:
         raise UsageError(f"PNG encoder {opts.png_encoder!r} is not available here; available: {list(PNG_ENCODERS)}")
     topics = Topics.coped(opts.ground, opts.aerial, **opts.topics)
+    names = topics.as_dict()
+    for key, topic in names.items():
+        twins = [k for k, t in names.items() if t == topic and k != key]
+        if twins:
+            raise UsageError(f"{key.replace('_', ' ')} and {twins[0].replace('_', ' ')} are the same topic {topic}")
     bags_dir = Path(opts.bags)
     t_start = time.perf_counter()
     bags = find_bags(bags_dir)
