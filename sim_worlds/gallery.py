@@ -64,8 +64,8 @@ def legend(width: int) -> np.ndarray:
     x = 4
     for c in CLASSES:
         cv2.rectangle(img, (x, 5), (x + 12, 17), tuple(int(v) for v in c["color"]), -1)
-        cv2.putText(img, c["name"], (x + 15, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
-        x += 20 + 8 * len(c["name"])
+        cv2.putText(img, c["name"], (x + 14, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 18 + 6 * len(c["name"])
     return img
 
 
@@ -86,7 +86,7 @@ def column_titles(width: int, size: int) -> np.ndarray:
     return img
 
 
-def make_gallery(out: Path, size: int = 128, seeds=(0, 1), frames=(10, 60)) -> Path:
+def make_gallery(out: Path, size: int = 100, seeds=(0, 1), frames=(10, 60)) -> Path:
     import cv2
 
     blocks = []
@@ -107,7 +107,7 @@ def make_gallery(out: Path, size: int = 128, seeds=(0, 1), frames=(10, 60)) -> P
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="docs/sim_gallery.png", help="PNG to write (default: %(default)s)")
-    p.add_argument("--size", type=int, default=128, help="image side in pixels (default: %(default)s)")
+    p.add_argument("--size", type=int, default=100, help="image side in pixels (default: %(default)s)")
     p.add_argument("--seeds", default="0,1", help="comma-separated world seeds (default: %(default)s)")
     p.add_argument("--frames", default="10,60", help="comma-separated frame indices (default: %(default)s)")
     a = p.parse_args(argv)

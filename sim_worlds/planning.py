@@ -141,7 +141,8 @@ def plan_tour(scene: Scene, rng: np.random.Generator, length: float, robot_radiu
     goals = [g for g in (occ.nearest_free(*g) for g in scene.goals) if g is not None]
     if len(goals) < 2:
         raise RuntimeError(f"{scene.world} world has fewer than two reachable goals")
-    order = list(rng.permutation(len(goals)))
+    # start at the scene's first goal (the front of the main house outdoors), then random order
+    order = [0] + [int(i) + 1 for i in rng.permutation(len(goals) - 1)]
     cur = goals[order[0]]
     pieces = [np.array([cur])]
     total = 0.0
