@@ -398,3 +398,37 @@ def test_bad_input_exits_2_with_a_message(world, capsys, monkeypatch, argv, need
     assert main(args) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err
+
+
+# --------------------------------------------------------------------------- PNG strips
+
+
+def test_strips_hold_input_truth_each_model_errors_and_legend(predicted, world):
+    strips = sorted((world / "strips").glob("*.png"))
+    assert [p.name for p in strips] == [f"{s}_{i:06d}.png" for s in SEQS for i in range(FRAMES)]
+    img = cv2.cvtColor(cv2.imread(str(strips[1])), cv2.COLOR_BGR2RGB)
+    label = cv2.imread(str(world / "ds" / "seq_000" / "ground" / "label" / "000001.png"), cv2.IMREAD_UNCHANGED)
+    rgb = cv2.cvtColor(cv2.imread(str(world / "ds" / "seq_000" / "ground" / "rgb" / "000001.png")), cv2.COLOR_BGR2RGB)
+    colours = np.zeros((256, 3), np.uint8)
+    for c in CLASSES:
+        colours[c["id"]] = c["color"]
+
+    def found(tile):
+        big = cv2.resize(tile, (192, 192), interpolation=cv2.INTER_NEAREST)
+        return cv2.matchTemplate(img, big, cv2.TM_SQDIFF).min() == 0
+
+    assert found(rgb), "the input image is not in the strip"
+    assert found(colours[label]), "the ground truth is not in the strip"
+    # six tiles: input | GT | fcn | caml | error fcn | error caml, 192 px each with 4 px gaps
+    assert img.shape[1] == 6 * 192 + 7 * 4
+    legend = img[-40:]
+    for c in CLASSES:
+        assert (legend == c["color"]).all(axis=2).sum() > 20, f"{c['name']} swatch missing from the legend"
+
+
+def test_view_strips_show_both_robots(world, tmp_path):
+    assert main(["view", str(world / "ds"), "--strips", str(tmp_path), "--max-frames", "1", "--quiet"]) == 0
+    (strip,) = tmp_path.glob("*.png")
+    img = cv2.imread(str(strip))
+    # ground 64x64 and drone 48x40, each as rgb | depth | labels at 192 px high
+    assert img.shape[1] == 3 * 192 + 3 * round(48 * 192 / 40) + 7 * 4

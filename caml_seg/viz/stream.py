@@ -19,7 +19,7 @@ from caml_seg.data.format import DatasetReader
 from caml_seg.viz import entities as ent
 from caml_seg.viz import strips as st
 from caml_seg.viz.frames import Frame, camera_centers, iter_frames, model_batch
-from caml_seg.viz.geometry import error_map
+from caml_seg.viz.geometry import confusion_counts, error_map
 
 #: The robot whose view the models segment (caml_seg.models.segmenter.EGO).
 EGO = "ground"
@@ -43,6 +43,7 @@ class StreamStats:
     strips_s: float = 0.0
     miou: dict = field(default_factory=dict)  # model → dataset-level mIoU over the frames logged
     labeled: int = 0  # frames with a ground-truth label for the ego robot
+    per_frame: list = field(default_factory=list)  # (load, forward, logging) seconds of each frame
 
 
 def log_static(rec, reader: DatasetReader, models: Sequence[NamedModel]) -> None:
@@ -185,7 +186,7 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
             errors[name] = error_map(pred, label)
             ent.log_error(rec, EGO, name, errors[name])
             cm = ConfusionMatrix(num_classes)
-            cm.update(torch.from_numpy(pred.astype(np.int64)), torch.from_numpy(label.astype(np.int64)))
+            cm.matrix += torch.from_numpy(confusion_counts(pred, label, num_classes))
             totals[name].merge(cm)
             mious[name] = cm.compute()["miou"]
             if not np.isnan(mious[name]):
@@ -199,6 +200,7 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
             log_robot(rec, frame, role, classes, point_stride)
         t4 = time.perf_counter()
         stats.log_s += (t4 - t3) + (t2 - t1)
+        stats.per_frame.append((t1 - t0, t3 - t2, (t4 - t3) + (t2 - t1)))
 
         if strips_dir is not None:
             tiles = strip_tiles(frame, lut, preds, errors, mious)
