@@ -274,13 +274,8 @@ def test_pinhole_intrinsics_are_scaled_with_the_images(predicted):
 
 def test_blueprint_lays_out_every_view(predicted):
     path, _ = predicted
-    reader = RrdReader(path)
-    assert reader.blueprints(), "no blueprint in the recording"
-    names = set()
-    for chunk in reader.stream(store=reader.blueprints()[0]):
-        rb = chunk.to_record_batch()
-        if "ViewBlueprint:display_name" in rb.schema.names:
-            names.update(v[0] for v in rb.column("ViewBlueprint:display_name").to_pylist() if v)
+    assert RrdReader(path).blueprints(), "no blueprint in the recording"
+    names = blueprint_view_names(path)
     for want in ("ground · rgb", "aerial (drone) · depth", "ground · ground truth", "prediction · fcn",
                  "prediction · caml", "error · caml", "3D · image colours", "3D · class colours", "mIoU"):
         assert want in names, f"{want!r} not among the blueprint's views {sorted(names)}"
@@ -432,3 +427,26 @@ def test_view_strips_show_both_robots(world, tmp_path):
     img = cv2.imread(str(strip))
     # ground 64x64 and drone 48x40, each as rgb | depth | labels at 192 px high
     assert img.shape[1] == 3 * 192 + 3 * round(48 * 192 / 40) + 7 * 4
+
+
+def blueprint_view_names(path):
+    reader = RrdReader(path)
+    names = set()
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            names.update(v[0] for v in rb.column("ViewBlueprint:display_name").to_pylist() if v)
+    return names
+
+
+def test_saved_blueprint_asset_is_current(tmp_path):
+    """viz/caml_seg_view.rbl is what the code builds today (else: regenerate it, see viz/README.md)."""
+    from pathlib import Path
+
+    from caml_seg.viz.blueprint import main as save_blueprint
+
+    asset = Path(__file__).resolve().parents[1] / "viz" / "caml_seg_view.rbl"
+    assert save_blueprint([str(tmp_path / "now.rbl")]) == 0
+    assert RrdReader(asset).blueprints()[0].application_id == "caml-seg"
+    assert blueprint_view_names(asset) == blueprint_view_names(tmp_path / "now.rbl")
+    assert {"ground · rgb", "aerial · depth", "3D · image colours"} <= blueprint_view_names(asset)
