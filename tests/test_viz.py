@@ -175,9 +175,13 @@ def test_predict_recording_has_every_entity(predicted):
     n = len(SEQS) * FRAMES
     for e in ("/ground/rgb", "/aerial/depth", "/ground/pred/fcn", "/world/aerial/camera", "/world/ground/points/class"):
         assert [r["frame"] for r in rows[e]] == list(range(n)), e
-    # the unlabeled ego frame has a prediction but no error map and no mIoU point
+    # the unlabeled ego frame has a prediction but no error map and no mIoU point, and the
+    # previous frame's truth and errors are cleared rather than left on screen as if current
     assert len(rows["/ground/pred/caml"]) == n
-    assert [r["frame"] for r in rows["/ground/error/caml"]] == [f for f in range(n) if f != n - 1]
+    for e in ("/ground/error/caml", "/ground/label"):
+        images = [r["frame"] for r in rows[e] if "SegmentationImage:buffer" in r]
+        clears = [r["frame"] for r in rows[e] if r.get("Clear:is_recursive")]
+        assert images == [f for f in range(n) if f != n - 1] and clears == [n - 1], e
     assert len(rows["/metrics/miou/fcn"]) == n - 1
     assert len(rows["/world/ground/trajectory"]) == len(SEQS)
 
@@ -230,8 +234,8 @@ def test_predictions_match_the_models_and_miou_matches_the_labels(predicted, wor
                 continue
             label = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             assert miou[f] == pytest.approx(reference_miou(got, label, len(CLASSES)))
-            err, _ = image_of(rows[f"/ground/error/{m}"][[r["frame"] for r in rows[f"/ground/error/{m}"]].index(f)],
-                              "SegmentationImage")
+            (err_row,) = [r for r in rows[f"/ground/error/{m}"] if r["frame"] == f]
+            err, _ = image_of(err_row, "SegmentationImage")
             np.testing.assert_array_equal(err == 1, (got != label) & (label != 255))
             np.testing.assert_array_equal(err == 2, label == 255)
 

@@ -117,7 +117,7 @@ def run_stream(args, *, dataset: str, models=(), size: int | None = None, device
             sink.close(wait=False)
         raise
     per = 1000.0 / max(stats.frames, 1)
-    say(f"{stats.frames} frame(s) from {len(sequences)} sequence(s): load {stats.load_s * per:.1f} ms/frame, "
+    say(f"{stats.frames} frame(s) from {stats.sequences} sequence(s): load {stats.load_s * per:.1f} ms/frame, "
         f"forward {stats.forward_s * per:.1f} ms/frame, logging {stats.log_s * per:.1f} ms/frame"
         + (f", strips {stats.strips_s * per:.1f} ms/frame" if args.strips else ""))
     for name, miou in stats.miou.items():

@@ -41,6 +41,11 @@ def path(*parts: str) -> str:
     return "/".join(parts)
 
 
+def _log(rec: rr.RecordingStream, entity: str, archetype) -> str:
+    rec.log(entity, archetype)
+    return entity
+
+
 def set_frame_time(rec: rr.RecordingStream, frame_no: int, seconds: float) -> None:
     rec.set_time(FRAME_TIMELINE, sequence=frame_no)
     rec.set_time(TIME_TIMELINE, duration=seconds)
@@ -67,51 +72,58 @@ def log_world_axes(rec: rr.RecordingStream) -> None:
 # --------------------------------------------------------------------------- 2D, per robot
 
 
-def log_rgb(rec: rr.RecordingStream, role: str, rgb: np.ndarray) -> None:
-    rec.log(path(role, "rgb"), rr.Image(rgb))
+def log_rgb(rec: rr.RecordingStream, role: str, rgb: np.ndarray) -> str:
+    return _log(rec, path(role, "rgb"), rr.Image(rgb))
 
 
-def log_depth(rec: rr.RecordingStream, role: str, depth_mm: np.ndarray) -> None:
-    rec.log(path(role, "depth"), rr.DepthImage(depth_mm, meter=1000.0))
+def log_depth(rec: rr.RecordingStream, role: str, depth_mm: np.ndarray) -> str:
+    return _log(rec, path(role, "depth"), rr.DepthImage(depth_mm, meter=1000.0))
 
 
-def log_label(rec: rr.RecordingStream, role: str, label: np.ndarray) -> None:
-    rec.log(path(role, "label"), rr.SegmentationImage(label))
+def log_label(rec: rr.RecordingStream, role: str, label: np.ndarray) -> str:
+    return _log(rec, path(role, "label"), rr.SegmentationImage(label))
 
 
-def log_prediction(rec: rr.RecordingStream, role: str, model: str, pred: np.ndarray) -> None:
-    rec.log(path(role, "pred", model), rr.SegmentationImage(pred))
+def log_prediction(rec: rr.RecordingStream, role: str, model: str, pred: np.ndarray) -> str:
+    return _log(rec, path(role, "pred", model), rr.SegmentationImage(pred))
 
 
-def log_error(rec: rr.RecordingStream, role: str, model: str, error: np.ndarray) -> None:
-    rec.log(path(role, "error", model), rr.SegmentationImage(error))
+def log_error(rec: rr.RecordingStream, role: str, model: str, error: np.ndarray) -> str:
+    return _log(rec, path(role, "error", model), rr.SegmentationImage(error))
 
 
 # --------------------------------------------------------------------------- 3D
 
 
 def log_camera(rec: rr.RecordingStream, role: str, K: np.ndarray, T_world_cam: np.ndarray,
-               resolution: tuple[int, int], image_plane_distance: float = 0.3) -> None:
+               resolution: tuple[int, int], image_plane_distance: float = 0.3) -> str:
     """The camera's pose and its pinhole. Rerun's Pinhole default axes (RDF) are OpenCV's."""
     T = np.asarray(T_world_cam, dtype=np.float64)
-    rec.log(path("world", role, "camera"), rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-    rec.log(path("world", role, "camera", "image"),
+    camera = path("world", role, "camera")
+    rec.log(camera, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+    rec.log(path(camera, "image"),
             rr.Pinhole(image_from_camera=K, resolution=list(resolution), camera_xyz=rr.ViewCoordinates.RDF,
                        image_plane_distance=image_plane_distance))
+    return camera
 
 
 def log_points(rec: rr.RecordingStream, role: str, depth_m: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
-               rgb: np.ndarray | None, classes: np.ndarray | None, stride: int = 2, radius_px: float = 1.5) -> None:
+               rgb: np.ndarray | None, classes: np.ndarray | None, stride: int = 2,
+               radius_px: float = 1.5) -> list[str]:
     """The depth as a world-frame point cloud, once coloured by the image, once by class.
 
     Radii are in screen pixels, so clouds read the same indoors (metres) and outdoors (tens).
     """
     radius = rr.components.Radius.ui_points(radius_px)
     points, (v, u) = backproject(depth_m, K, T_world_cam, stride)
+    logged = []
     if rgb is not None:
-        rec.log(path("world", role, "points", "rgb"), rr.Points3D(points, colors=rgb[v, u], radii=radius))
+        logged.append(_log(rec, path("world", role, "points", "rgb"),
+                           rr.Points3D(points, colors=rgb[v, u], radii=radius)))
     if classes is not None:
-        rec.log(path("world", role, "points", "class"), rr.Points3D(points, class_ids=classes[v, u], radii=radius))
+        logged.append(_log(rec, path("world", role, "points", "class"),
+                           rr.Points3D(points, class_ids=classes[v, u], radii=radius)))
+    return logged
 
 
 def log_trajectory(rec: rr.RecordingStream, role: str, centers: np.ndarray) -> None:
@@ -119,6 +131,12 @@ def log_trajectory(rec: rr.RecordingStream, role: str, centers: np.ndarray) -> N
 
 
 # --------------------------------------------------------------------------- metrics and notes
+
+
+def clear(rec: rr.RecordingStream, entity: str) -> None:
+    """Blank an entity (and what is below it) from now on: a robot or a sensor that skipped this
+    frame must not leave its last image on screen, as if it were current."""
+    rec.log(entity, rr.Clear(recursive=True))
 
 
 def log_miou(rec: rr.RecordingStream, model: str, value: float, running: bool = False) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -117,6 +118,10 @@ class RerunServer:
             self.proc.stderr.close()
 
 
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 class Sink:
     """Opens a recording on a target; ``close()`` flushes it (and, for ``serve``, keeps the
     server up until Ctrl-C when ``wait`` is set, so the viewer can still be opened)."""
@@ -141,16 +146,25 @@ class Sink:
             raise UsageError(f"unknown rerun target {target.kind!r}")
 
     def close(self, wait: bool = False) -> None:
-        self.rec.flush()
-        if self.server is not None and wait:
-            self.log("rerun: all frames sent; serving until Ctrl-C")
-            try:
-                while self.server.proc.poll() is None:
-                    time.sleep(0.5)
-            except KeyboardInterrupt:
-                pass
-        self.rec.disconnect()
-        if self.server is not None:
-            self.server.stop()
+        try:
+            self.rec.flush()
+            if self.server is not None and wait:
+                self.log("rerun: all frames sent; serving until Ctrl-C")
+                self._serve_until_interrupted()
+            self.rec.disconnect()
+        finally:
+            if self.server is not None:
+                self.server.stop()
         if self.target.kind == "save":
             self.log(f"rerun: wrote {self.target.path}")
+
+    def _serve_until_interrupted(self) -> None:
+        # SIGTERM (a batch system, `kill`) ends the wait like Ctrl-C, so the server is stopped too
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+        try:
+            while self.server.proc.poll() is None:
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)

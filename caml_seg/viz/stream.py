@@ -37,6 +37,7 @@ class NamedModel:
 @dataclass
 class StreamStats:
     frames: int = 0
+    sequences: int = 0
     load_s: float = 0.0
     forward_s: float = 0.0
     log_s: float = 0.0
@@ -60,18 +61,20 @@ def log_sequence(rec, reader: DatasetReader, sequence: str, frames: int) -> None
         ent.log_trajectory(rec, role, centers)
 
 
-def log_robot(rec, frame: Frame, role: str, classes: np.ndarray | None, point_stride: int) -> None:
-    """A robot's images, camera and point clouds at this frame."""
+def log_robot(rec, frame: Frame, role: str, classes: np.ndarray | None, point_stride: int) -> list[str]:
+    """A robot's images, camera and point clouds at this frame; returns the entities logged."""
     a = frame.agents[role]
+    logged = []
     if a.rgb is not None:
-        ent.log_rgb(rec, role, a.rgb)
+        logged.append(ent.log_rgb(rec, role, a.rgb))
     if a.depth_mm is not None:
-        ent.log_depth(rec, role, a.depth_mm)
+        logged.append(ent.log_depth(rec, role, a.depth_mm))
     if a.label is not None:
-        ent.log_label(rec, role, a.label)
-    ent.log_camera(rec, role, a.K, a.T_world_cam, a.resolution)
+        logged.append(ent.log_label(rec, role, a.label))
+    logged.append(ent.log_camera(rec, role, a.K, a.T_world_cam, a.resolution))
     if a.depth_mm is not None and point_stride > 0:
-        ent.log_points(rec, role, a.depth, a.K, a.T_world_cam, a.rgb, classes, stride=point_stride)
+        logged += ent.log_points(rec, role, a.depth, a.K, a.T_world_cam, a.rgb, classes, stride=point_stride)
+    return logged
 
 
 def predict(models: Sequence[NamedModel], frame: Frame, size: int, device) -> dict[str, np.ndarray]:
@@ -152,6 +155,7 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
     stats.log_s += time.perf_counter() - t
 
     current, seq_start, offset, last = None, 0.0, 0.0, 0.0
+    last_shown: list[str] = []  # entities logged at the previous frame: cleared if absent now
     frames = iter_frames(reader, sequences, size=size, every=every, max_frames=max_frames)
     while True:
         t0 = time.perf_counter()
@@ -161,15 +165,15 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
         t1 = time.perf_counter()
         stats.load_s += t1 - t0
 
-        new_sequence = frame.sequence != current
-        if new_sequence:
+        if frame.sequence != current:
             if current is not None:
                 offset = last + SEQUENCE_GAP_S
             current, seq_start = frame.sequence, frame.time
+            stats.sequences += 1
+            ent.set_frame_time(rec, stats.frames, offset)
+            log_sequence(rec, reader, frame.sequence, len(reader.frames(frame.sequence)))
         last = offset + frame.time - seq_start
         ent.set_frame_time(rec, stats.frames, last)
-        if new_sequence:
-            log_sequence(rec, reader, frame.sequence, len(reader.frames(frame.sequence)))
         t2 = time.perf_counter()
 
         ego = frame.agents.get(EGO)
@@ -179,12 +183,13 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
 
         label = ego.label if ego is not None else None
         errors, mious = {}, {}
+        shown = []
         for name, pred in preds.items():
-            ent.log_prediction(rec, EGO, name, pred)
+            shown.append(ent.log_prediction(rec, EGO, name, pred))
             if label is None:
                 continue
             errors[name] = error_map(pred, label)
-            ent.log_error(rec, EGO, name, errors[name])
+            shown.append(ent.log_error(rec, EGO, name, errors[name]))
             cm = ConfusionMatrix(num_classes)
             cm.matrix += torch.from_numpy(confusion_counts(pred, label, num_classes))
             totals[name].merge(cm)
@@ -197,7 +202,10 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
             classes = frame.agents[role].label
             if classes is None and role == EGO and preds:
                 classes = next(iter(preds.values()))
-            log_robot(rec, frame, role, classes, point_stride)
+            shown += log_robot(rec, frame, role, classes, point_stride)
+        for entity in sorted(set(last_shown) - set(shown)):
+            ent.clear(rec, entity)
+        last_shown = shown
         t4 = time.perf_counter()
         stats.log_s += (t4 - t3) + (t2 - t1)
         stats.per_frame.append((t1 - t0, t3 - t2, (t4 - t3) + (t2 - t1)))
