@@ -48,8 +48,12 @@ class CorruptImage(Exception):
 # --------------------------------------------------------------------------- colour
 
 
+#: OpenCV ≥ 4.10 decodes straight to RGB, saving a conversion per image.
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
+
 def decode_color(data: bytes | memoryview | np.ndarray) -> np.ndarray:
-    """BGR uint8 (H, W, 3) of a JPEG or PNG colour payload; CorruptImage if it is not complete."""
+    """RGB uint8 (H, W, 3) of a JPEG or PNG colour payload; CorruptImage if it is not complete."""
     buf = data if isinstance(data, bytes) else bytes(data)
     if buf[:2] == JPEG_SOI:
         # libjpeg returns a grey-padded image for a truncated file: the end marker is the check.
@@ -59,22 +63,23 @@ def decode_color(data: bytes | memoryview | np.ndarray) -> np.ndarray:
         png_info(buf)
     else:
         raise CorruptImage(f"neither JPEG nor PNG (starts with {buf[:4].hex() or 'nothing'})")
-    img = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+    arr = np.frombuffer(buf, np.uint8)
+    img = cv2.imdecode(arr, _IMREAD_RGB if _IMREAD_RGB is not None else cv2.IMREAD_COLOR)
     if img is None:
         raise CorruptImage("image data does not decode")
-    return img
+    return img if _IMREAD_RGB is not None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def encode_rgb_png_from_bgr(bgr: np.ndarray, encoder: str = PNG_ENCODERS[0]) -> bytes:
-    """PNG bytes of an RGB image given as OpenCV BGR, by ``encoder`` ('fpng' or 'cv2', level 1
-    like caml_seg.data.format.encode_png). Both decode to the same pixels."""
+def encode_rgb_png(rgb: np.ndarray, encoder: str = PNG_ENCODERS[0]) -> bytes:
+    """PNG bytes of an RGB uint8 image by ``encoder``: 'fpng', or 'cv2' (libpng at level 1, like
+    caml_seg.data.format.encode_png). Both decode to the same pixels."""
     if encoder == "fpng":
         if _fpng is None:
             raise ValueError("the fpng encoder is not installed (pip install fpng)")
-        return _fpng.from_ndarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        return _fpng.from_ndarray(np.ascontiguousarray(rgb))
     if encoder != "cv2":
         raise ValueError(f"unknown PNG encoder {encoder!r}; available: {list(PNG_ENCODERS)}")
-    ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()

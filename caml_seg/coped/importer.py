@@ -33,7 +33,7 @@ import numpy as np
 from caml_seg.coped.bags import BagInfo, Topics, check_topics, find_bags, group_sequences, iter_messages
 from caml_seg.coped.calibration import D435_SOURCE, d435_default, load_intrinsics
 from caml_seg.coped.geometry import DEFAULT_T_BODY_CAM, interpolate_poses
-from caml_seg.coped.images import PNG_ENCODERS, CorruptImage, decode_color, depth_png, encode_rgb_png_from_bgr
+from caml_seg.coped.images import PNG_ENCODERS, CorruptImage, decode_color, depth_png, encode_rgb_png
 from caml_seg.coped.labels import (
     UNLABELED_CLASSES,
     find_class_map,
@@ -474,8 +474,8 @@ class _SequenceWriter:
         if plan.label is not None:
             label = self._label(plan.label)
         t1 = time.perf_counter()
-        rgb_png = encode_rgb_png_from_bgr(colour, self.encoder)
-        aerial_png = encode_rgb_png_from_bgr(aerial, self.encoder) if aerial is not None else None
+        rgb_png = encode_rgb_png(colour, self.encoder)
+        aerial_png = encode_rgb_png(aerial, self.encoder) if aerial is not None else None
         t2 = time.perf_counter()
         g, a = self.ground, self.aerial
         write_bytes_atomic(image_path(self.root, self.seq, g, "rgb", file), rgb_png)

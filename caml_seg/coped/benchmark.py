@@ -1,0 +1,216 @@
+"""Import benchmark: a ~1 GB pair of CoPeD-style bags at 640×480, imported by ``caml-seg import-coped``
+in a child process whose peak RSS (``resource.getrusage(RUSAGE_CHILDREN)``) and paired frames per
+second are reported. Figures: docs/coped.md.
+
+    python -m caml_seg.coped.benchmark [--gb 1.0] [--dir /tmp/coped-bench] [--workers N] [--json FILE]
+
+The bags are written with rosbags' Writer from a pool of distinct frames (textured colour as JPEG,
+noisy planar depth as 16-bit PNG in compressedDepth form, sizes like a RealSense's), with CoPeD's
+rates and unsynchronised clocks: colour 30 Hz with jitter, depth a few ms off with 1 % missing, the
+aerial camera on its own phase with 2 % missing, odometry at 50 Hz (ground) and 30 Hz (aerial).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from caml_seg.coped.bags import CAMERA_INFO, COMPRESSED_IMAGE, ODOMETRY, Topics
+from caml_seg.coped.images import COLOR_FORMAT, DEPTH_FORMAT, compressed_depth_payload
+from caml_seg.coped.importer import typestore
+
+W, H = 640, 480
+POOL = 24
+K = np.array([[615.0, 0, 319.5], [0, 615.0, 239.5], [0, 0, 1]])
+
+
+def _colour(rng: np.random.Generator, shade: int) -> bytes:
+    y, x = np.mgrid[0:H, 0:W].astype(np.float32)
+    img = np.stack([x / W * 180 + shade, y / H * 160 + 40, (x + y) / (W + H) * 120 + 60], -1)
+    for _ in range(30):
+        c = (int(rng.integers(0, W)), int(rng.integers(0, H)))
+        col = [int(v) for v in rng.integers(0, 256, 3)]
+        if rng.random() < 0.5:
+            cv2.circle(img, c, int(rng.integers(8, 60)), col, -1)
+        else:
+            cv2.rectangle(img, c, (c[0] + int(rng.integers(10, 120)), c[1] + int(rng.integers(10, 90))), col, -1)
+    img += rng.normal(0, 3, img.shape).astype(np.float32)
+    bgr = np.clip(img, 0, 255).astype(np.uint8)
+    return cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+
+
+def _depth(rng: np.random.Generator) -> bytes:
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    z = 1.5 + 2.5 * y / H + 0.8 * np.sin(x / 90.0) + rng.uniform(-0.3, 0.3)
+    z *= 1 + rng.normal(0, 0.004, z.shape) * z  # RealSense-like noise growing with distance
+    mm = np.rint(z * 1000).astype(np.uint16)
+    mm[rng.random(mm.shape) < 0.03] = 0  # holes
+    return cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 3])[1].tobytes()
+
+
+def _header(t, ns: int, frame: str, seq: int):
+    return t["std_msgs/msg/Header"](seq=seq, stamp=t["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                                    frame_id=frame)
+
+
+def _odom(t, ns: int, seq: int, x: float, y: float, yaw: float, frame: str):
+    pose = t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](x=x, y=y, z=0.0),
+                                       orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2),
+                                                                                   w=math.cos(yaw / 2)))
+    v = t["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+    return t[ODOMETRY](header=_header(t, ns, frame, seq), child_frame_id="base_link",
+                       pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+                       twist=t["geometry_msgs/msg/TwistWithCovariance"](
+                           twist=t["geometry_msgs/msg/Twist"](linear=v, angular=v), covariance=np.zeros(36)))
+
+
+def write_bench_bags(out: Path, gigabytes: float, seed: int = 0) -> tuple[list[Path], int]:
+    """Write the ground and aerial bag of sequence BENCH under ``out``; returns (paths, colour frames)."""
+    from rosbags.rosbag1 import Writer
+
+    ts = typestore()
+    t = ts.types
+    rng = np.random.default_rng(seed)
+    colours = [_colour(rng, 3 * i) for i in range(POOL)]
+    depths = [_depth(rng) for _ in range(POOL)]
+    per_frame = np.mean([len(c) for c in colours]) * 2 + np.mean([len(d) for d in depths]) + 1500
+    n = int(gigabytes * 1e9 / per_frame)
+    topics = Topics.coped("wanda", "race1")
+    data = out / "BENCH" / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    paths = [data / "BENCH_wanda_2023-05-19-15-37-54.bag", data / "BENCH_race1_2023_05_19_04_00_PM_1.bag"]
+    for p in paths:
+        p.unlink(missing_ok=True)
+    t0 = 1_684_525_074_000_000_000
+    period = 1e9 / 30
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    with Writer(paths[0]) as g, Writer(paths[1]) as a:
+        gc = {k: g.add_connection(v, m, typestore=ts) for k, v, m in (
+            ("c", topics.ground_color, COMPRESSED_IMAGE), ("i", topics.ground_info, CAMERA_INFO),
+            ("d", topics.ground_depth, COMPRESSED_IMAGE), ("o", topics.ground_odom, ODOMETRY))}
+        ac = {k: a.add_connection(v, m, typestore=ts) for k, v, m in (
+            ("c", topics.aerial_color, COMPRESSED_IMAGE), ("o", topics.aerial_odom, ODOMETRY))}
+        odom_g = odom_a = 0
+        for k in range(n):
+            ns = t0 + int(k * period + rng.uniform(-2e6, 2e6))
+            frame = "wanda_forward_color_optical_frame"
+            img = t[COMPRESSED_IMAGE](header=_header(t, ns, frame, k), format=COLOR_FORMAT,
+                                      data=np.frombuffer(colours[k % POOL], np.uint8))
+            g.write(gc["c"], ns, ts.serialize_ros1(img, COMPRESSED_IMAGE))
+            info = t[CAMERA_INFO](header=_header(t, ns, frame, k), height=H, width=W, distortion_model="plumb_bob",
+                                  D=np.zeros(5), K=K.ravel(), R=np.eye(3).ravel(), P=P.ravel(), binning_x=0,
+                                  binning_y=0, roi=roi)
+            g.write(gc["i"], ns, ts.serialize_ros1(info, CAMERA_INFO))
+            if rng.random() > 0.01:
+                dns = ns + int(rng.uniform(-3e6, 3e6))
+                dm = t[COMPRESSED_IMAGE](header=_header(t, dns, frame, k), format=DEPTH_FORMAT,
+                                         data=np.frombuffer(compressed_depth_payload(depths[(k * 7) % POOL]), np.uint8))
+                g.write(gc["d"], max(dns, ns), ts.serialize_ros1(dm, COMPRESSED_IMAGE))
+            if rng.random() > 0.02:
+                ans = ns + int(7e6 + rng.uniform(-3e6, 3e6))
+                am = t[COMPRESSED_IMAGE](header=_header(t, ans, "race1_cam1", k), format=COLOR_FORMAT,
+                                         data=np.frombuffer(colours[(k * 5 + 3) % POOL], np.uint8))
+                a.write(ac["c"], ans, ts.serialize_ros1(am, COMPRESSED_IMAGE))
+            while odom_g * 2e7 <= (k + 1) * period + 5e7:  # 50 Hz, running ahead of the images
+                ons = t0 - int(5e7) + odom_g * int(2e7)
+                s = (ons - t0) / 1e9
+                g.write(gc["o"], ons, ts.serialize_ros1(_odom(t, ons, odom_g, 0.5 * s, 0.0, 0.1 * s, "wanda/odom"), ODOMETRY))
+                odom_g += 1
+            while odom_a * period <= (k + 1) * period + 5e7:  # 30 Hz
+                ons = t0 - int(5e7) + int(odom_a * period)
+                s = (ons - t0) / 1e9
+                a.write(ac["o"], ons, ts.serialize_ros1(_odom(t, ons, odom_a, 0.0, 1.0 * s, 0.0, "map"), ODOMETRY))
+                odom_a += 1
+    return paths, n
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--gb", type=float, default=1.0, help="total size of the bag pair (default: 1.0)")
+    p.add_argument("--dir", default="/tmp/coped-bench", help="work folder (bags, dataset)")
+    p.add_argument("--workers", type=int, default=None, help="import-coped --workers (default: its own)")
+    p.add_argument("--png-encoder", choices=["fpng", "cv2"], help="import-coped --png-encoder")
+    p.add_argument("--reuse", action="store_true", help="reuse bags already in --dir")
+    p.add_argument("--json", help="write the figures here as JSON")
+    args = p.parse_args(argv)
+    work = Path(args.dir)
+    bags_dir = work / "bags"
+    existing = sorted(bags_dir.rglob("*.bag")) if args.reuse else []
+    t0 = time.perf_counter()
+    if existing:
+        paths, frames = existing, None
+    else:
+        shutil.rmtree(bags_dir, ignore_errors=True)
+        paths, frames = write_bench_bags(bags_dir, args.gb)
+    gen_s = time.perf_counter() - t0
+    size = sum(q.stat().st_size for q in paths)
+    print(f"bags: {size / 1e9:.3f} GB in {len(paths)} files ({gen_s:.1f} s to write)", file=sys.stderr)
+    out = work / "dataset"
+    shutil.rmtree(out, ignore_errors=True)
+    summary = work / "summary.json"
+    cmd = [sys.executable, "-m", "caml_seg", "import-coped", "--bags", str(bags_dir), "--ground", "wanda",
+           "--aerial", "race1", "--out", str(out), "--json", str(summary)]
+    if args.workers is not None:
+        cmd += ["--workers", str(args.workers)]
+    if args.png_encoder:
+        cmd += ["--png-encoder", args.png_encoder]
+    t1 = time.perf_counter()
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+    wall = time.perf_counter() - t1
+    if proc.returncode != 0:
+        print(proc.stdout)
+        return proc.returncode
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)  # the import is this process's only child
+    rss_mb = usage.ru_maxrss / 1024  # KiB on Linux
+    cpu_s = usage.ru_utime + usage.ru_stime
+    s = json.loads(summary.read_text())
+    written = s["frames"]
+    out_bytes = sum(f.stat().st_size for f in out.rglob("*.png"))
+    figures = {
+        "bag_bytes": size,
+        "colour_frames": frames,
+        "frames_written": written,
+        "with_aerial": sum(q["aerial_written"] for q in s["sequences"]),
+        "peak_rss_mb": round(rss_mb, 1),
+        "wall_s": round(wall, 2),
+        "scan_s": round(s["scan_s"], 2),
+        "write_s": round(s["write_s"], 2),
+        "frames_per_s_wall": round(written / wall, 1),
+        "frames_per_s_import": round(written / (s["scan_s"] + s["write_s"]), 1),
+        # load-independent: CPU seconds the import used (user + system), per frame
+        "cpu_s": round(cpu_s, 2),
+        "cpu_ms_per_frame": round(1000 * cpu_s / written, 2),
+        "load_avg_1min_after": round(os.getloadavg()[0], 2),
+        "worker_seconds": {k: round(v, 2) for k, v in s["timings"].items()},
+        "dataset_bytes": out_bytes,
+        "cpus": os.cpu_count(),
+        "png_encoder": args.png_encoder or _encoder(),
+    }
+    print(proc.stdout, end="")
+    print(json.dumps(figures, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(figures, indent=1) + "\n")
+    return 0
+
+
+def _encoder() -> str:
+    from caml_seg.coped.images import PNG_ENCODERS
+
+    return PNG_ENCODERS[0]
+
+
+if __name__ == "__main__":
+    sys.exit(main())
