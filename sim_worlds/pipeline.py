@@ -185,10 +185,10 @@ def write_sequence(out: Path, s: Settings, index: int, report=None) -> int:
 _QUEUE = None
 
 
-def _init_worker(queue):
+def _init_worker(queue, threads: int):
     global _QUEUE
     _QUEUE = queue
-    os.environ.setdefault("LP_NUM_THREADS", "1")  # one rasteriser thread per worker process
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))  # share the cores between workers' rasterisers
 
 
 def _worker(args):
@@ -233,24 +233,26 @@ def generate(out_dir, world: str = "indoor", frames: int = 100, size: int = 128,
 
         bar = tqdm(total=remaining, unit="frame", desc=f"generate {world}", dynamic_ncols=True)
     try:
-        if workers == 1 or len(todo) <= 1:
-            for i in todo:
-                write_sequence(out, s, i, report=bar.update if bar else None)
-        else:
-            import multiprocessing as mp
+        # Rendering always happens in spawned worker processes, even with one worker: once Mesa's
+        # llvmpipe (which links LLVM) is loaded, importing triton (pulled in by torchvision) in the
+        # same process segfaults on their clashing LLVM symbols. Keeping the GL stack out of the
+        # caller's process lets a notebook or `caml-seg train` generate data and then train.
+        import multiprocessing as mp
 
-            ctx = mp.get_context("spawn")
-            queue = ctx.Queue()
-            with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(queue,)) as pool:
-                res = pool.map_async(_worker, [(str(out), s, i) for i in todo], chunksize=1)
-                while not res.ready() or not queue.empty():
-                    try:
-                        k = queue.get(timeout=0.2)
-                    except Exception:  # queue.Empty
-                        continue
-                    if bar:
-                        bar.update(k)
-                res.get()
+        ctx = mp.get_context("spawn")
+        queue = ctx.Queue()
+        procs = max(1, min(workers, len(todo)))
+        threads = max(1, (os.cpu_count() or 1) // procs)
+        with ctx.Pool(procs, initializer=_init_worker, initargs=(queue, threads)) as pool:
+            res = pool.map_async(_worker, [(str(out), s, i) for i in todo], chunksize=1)
+            while not res.ready() or not queue.empty():
+                try:
+                    k = queue.get(timeout=0.2)
+                except Exception:  # queue.Empty
+                    continue
+                if bar:
+                    bar.update(k)
+            res.get()
     finally:
         if bar:
             bar.close()
