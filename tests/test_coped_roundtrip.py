@@ -274,3 +274,36 @@ def test_png_encoders_are_lossless(encoder):
     png = encode_rgb_png(rgb, encoder)
     back = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(back, rgb)
+
+
+def test_generate_coped_bag_then_import(tmp_path):
+    """`generate --format coped-bag` → import-coped → check-data reproduces `generate`'s own frames
+    (same seed; noise off, so JPEG is the only loss), in order."""
+    args = ["generate", "--world", "indoor", "--frames", "6", "--size", "32", "--seed", "3", "--noise", "0", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "caml")]) == 0
+    assert main([*args, "--out", str(tmp_path / "bags"), "--format", "coped-bag"]) == 0
+    assert main(["import-coped", "--bags", str(tmp_path / "bags"), "--ground", "wanda", "--aerial", "race1",
+                 "--out", str(tmp_path / "imported"), "--labels", str(tmp_path / "bags" / "labels"), "--quiet",
+                 "--aerial-intrinsics", str(tmp_path / "bags" / "seq_000" / "calib" / "race1_cam1_color.yaml")]) == 0
+    assert check_dataset(tmp_path / "imported") == []
+    src, got = DatasetReader(tmp_path / "caml"), DatasetReader(tmp_path / "imported")
+    seq = src.sequences[0]
+    clock = tmp_path / "bags" / seq / "calib" / "clock.yaml"  # present when a stamp was negative
+    shift = float(clock.read_text().split("stamp_offset_s:")[1]) if clock.exists() else 0.0
+    originals = [f for f in src.frames(seq) if "ground" in f["agents"]]
+    imported = got.frames(seq)
+    # every ground frame with depth comes back; the drone wherever its stamp is within 1/30 s
+    with_depth = [f for f in originals if src.load(seq, f, "ground", "depth") is not None]
+    assert len(imported) == len(with_depth) > 0
+    for f, o in zip(imported, with_depth):
+        g, og = f["agents"]["wanda"], o["agents"]["ground"]
+        assert abs(g["stamp"] - shift - og["stamp"]) < 1e-6
+        np.testing.assert_allclose(g["T_world_cam"], og["T_world_cam"], atol=1e-6)
+        np.testing.assert_array_equal(got.load(seq, f, "wanda", "depth"), src.load(seq, o, "ground", "depth"))
+        assert np.abs(got.load(seq, f, "wanda", "rgb").astype(int) - src.load(seq, o, "ground", "rgb")).mean() < 6.0
+        od = o["agents"].get("drone")
+        paired = od is not None and abs(od["stamp"] - og["stamp"]) <= 1 / 30
+        assert ("race1" in f["agents"]) == paired
+        if paired:
+            np.testing.assert_allclose(f["agents"]["race1"]["T_world_cam"], od["T_world_cam"], atol=1e-6)
+            np.testing.assert_allclose(f["agents"]["race1"]["K"], od["K"], atol=1e-9)

@@ -11,7 +11,10 @@ with CoPeD's topics, message types and encodings (docs/coped.md):
   camera_info YAML) for ``import-coped --aerial-intrinsics``.
 
 Odometry is the body pose ``T_world_cam · T_body_cam⁻¹`` with the importer's default extrinsic, so an
-import with default options gives back ``T_world_cam``. Stamps are each agent's own. The ego robot's
+import with default options gives back ``T_world_cam``. Stamps are each agent's own; ROS time cannot be
+negative, so a sequence with a negative stamp (synthetic clocks jitter around 0) is shifted by the
+smallest whole number of seconds that fixes it, for both robots alike, and the shift is written to
+``<out>/<SEQ>/calib/clock.yaml`` (``stamp_offset_s``). The ego robot's
 labels, which bags cannot carry, go to ``<out>/labels/<SEQ>/<sec>.<nsec>.png`` (named by the colour
 stamp) with ``<out>/labels/classes.json``, the layout ``import-coped --labels`` reads.
 """
@@ -19,6 +22,7 @@ stamp) with ``<out>/labels/classes.json``, the layout ``import-coped --labels`` 
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -33,11 +37,14 @@ from caml_seg.data.format import DatasetReader, read_png, write_bytes_atomic
 from caml_seg.errors import DataError
 
 
-def _ns(stamp: float, where: str) -> int:
-    ns = round(float(stamp) * 1e9)
-    if ns < 0:
-        raise DataError(where, f"stamp {stamp} is negative; ROS time starts at 0")
-    return ns
+def _to_ns(stamp: float, offset_ns: int) -> int:
+    return round(float(stamp) * 1e9) + offset_ns
+
+
+def _stamp_offset(frames: list[dict]) -> int:
+    """Whole seconds to add to a sequence's stamps so that none is negative."""
+    lowest = min((a["stamp"] for f in frames for a in f["agents"].values()), default=0.0)
+    return max(0, math.ceil(-lowest))
 
 
 class _Bag:
@@ -167,18 +174,19 @@ def export_bags(
         abag = (_Bag(bag_dir / f"{seq}_{aerial}_caml-seg.bag", {
             topics.aerial_color: COMPRESSED_IMAGE, topics.aerial_odom: ODOMETRY}) if a_agent else None)
         aerial_calib = None
+        offset_ns = _stamp_offset(frames) * 1_000_000_000
+
         try:
             for frame in frames:
-                where = f"{seq}/frames.jsonl index {frame['index']}"
                 ge = frame["agents"].get(g_agent)
                 if ge is not None:
                     labelled_any |= _write_ground(reader, seq, frame, ge, g_agent, gbag, topics, ground, out,
-                                                  jpeg_quality, where)
+                                                  jpeg_quality, _to_ns(ge["stamp"], offset_ns))
                 ae = frame["agents"].get(a_agent) if a_agent else None
                 if ae is not None:
                     rgb = reader.load(seq, frame, a_agent, "rgb")
                     if rgb is not None:
-                        ns = _ns(ae["stamp"], where)
+                        ns = _to_ns(ae["stamp"], offset_ns)
                         n = abag.seq[topics.aerial_color]
                         abag.write(topics.aerial_color, ns, _compressed(
                             ns, f"{aerial}/cam1_color_optical_frame", n, COLOR_FORMAT, encode_jpeg(rgb, jpeg_quality)))
@@ -195,6 +203,10 @@ def export_bags(
             if abag is not None:
                 abag.abort()
             raise
+        if offset_ns:
+            write_bytes_atomic(out / seq / "calib" / "clock.yaml",
+                               f"# added to every stamp of {seq} (ROS time cannot be negative)\n"
+                               f"stamp_offset_s: {offset_ns // 1_000_000_000}\n".encode())
         if aerial_calib is not None:
             write_bytes_atomic(out / seq / "calib" / f"{aerial}_cam1_color.yaml",
                                _camera_yaml(f"{aerial}_cam1_color", *aerial_calib).encode())
@@ -204,11 +216,10 @@ def export_bags(
     return paths
 
 
-def _write_ground(reader, seq, frame, entry, agent, bag, topics, robot, out, quality, where) -> bool:
+def _write_ground(reader, seq, frame, entry, agent, bag, topics, robot, out, quality, ns: int) -> bool:
     rgb = reader.load(seq, frame, agent, "rgb")
     if rgb is None:
         return False
-    ns = _ns(entry["stamp"], where)
     frame_id = f"{robot}_forward_color_optical_frame"
     n = bag.seq[topics.ground_color]
     bag.write(topics.ground_color, ns, _compressed(ns, frame_id, n, COLOR_FORMAT, encode_jpeg(rgb, quality)))
