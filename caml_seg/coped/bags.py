@@ -8,6 +8,7 @@ The sequence of a bag is the folder it lies in (a ``data`` folder stands for its
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -86,7 +87,7 @@ def open_reader(path: Path):
     reader = Reader(path)
     try:
         reader.open()
-    except (ReaderError, OSError, AssertionError, ValueError) as exc:
+    except (ReaderError, OSError, AssertionError, ValueError, KeyError, EOFError, RuntimeError, struct.error) as exc:
         raise DataError(path, f"is not a readable ROS1 bag ({exc})") from None
     return reader
 
@@ -165,7 +166,7 @@ def iter_messages(bags: list[BagInfo], topics: list[str]) -> Iterator[tuple[str,
                     pos = counters[conn.topic]
                     counters[conn.topic] = pos + 1
                     yield conn.topic, pos, raw
-            except (ReaderError, AssertionError, KeyError, ValueError, OSError, EOFError) as exc:
+            except (ReaderError, AssertionError, KeyError, ValueError, OSError, EOFError, RuntimeError, struct.error) as exc:
                 raise DataError(info.path, f"bag data is damaged ({type(exc).__name__}: {exc})") from None
         finally:
             reader.close()
