@@ -307,3 +307,15 @@ def test_generate_coped_bag_then_import(tmp_path):
         if paired:
             np.testing.assert_allclose(f["agents"]["race1"]["T_world_cam"], od["T_world_cam"], atol=1e-6)
             np.testing.assert_allclose(f["agents"]["race1"]["K"], od["K"], atol=1e-9)
+
+
+def test_benchmark_runs_small(tmp_path):
+    from caml_seg.coped import benchmark
+
+    out = tmp_path / "bench.json"
+    assert benchmark.main(["--gb", "0.004", "--dir", str(tmp_path / "work"), "--json", str(out)]) == 0
+    fig = json.loads(out.read_text())
+    # ~0.004 GB at ~520 KB per frame: a handful of 640x480 frames, nearly all paired
+    assert 0.003e9 < fig["bag_bytes"] < 0.006e9
+    assert 0 < fig["frames_written"] <= fig["colour_frames"] and fig["peak_rss_mb"] > 10
+    assert check_dataset(tmp_path / "work" / "dataset") == []
