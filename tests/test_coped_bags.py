@@ -135,15 +135,15 @@ def aerial_pose(t: int) -> np.ndarray:
     return np.array([[c, -s, 0, 0], [s, c, 0, 2 * (t - T0_NS) / 1e9], [0, 0, 1, 5.0], [0, 0, 0, 1]])
 
 
-def depth_message(k: int, t: int):
+def depth_message(k: int, t: int, depth_fn=depth_of):
     if k == 4:  # a plain PNG (no compressedDepth header), told apart by its format string
-        return compressed(t, "16UC1; png", png16(depth_of(k)))
+        return compressed(t, "16UC1; png", png16(depth_fn(k)))
     header12 = struct.pack("<iff", 0, 0.0, 0.0)
-    return compressed(t, "16UC1; compressedDepth", header12 + png16(depth_of(k)))
+    return compressed(t, "16UC1; compressedDepth", header12 + png16(depth_fn(k)))
 
 
 def make_bags(root, *, aerial_shift=0.0, corrupt=False, drop_topic=None, rename=None, aerial_robot="race1",
-              sequence="NYUARPL"):
+              sequence="NYUARPL", depth_fn=depth_of):
     data = root / sequence / "data"
     g, a = [], []
     shift = round(aerial_shift * 1e9)
@@ -151,7 +151,7 @@ def make_bags(root, *, aerial_shift=0.0, corrupt=False, drop_topic=None, rename=
         g.append((G_COLOR, compressed(COLOUR_T[k], "rgb8; jpeg compressed bgr8", jpeg(rgb_of(k)))))
         g.append((G_INFO, info(COLOUR_T[k])))
         if DEPTH_DT[k] is not None:
-            g.append((G_DEPTH, depth_message(k, COLOUR_T[k] + round(DEPTH_DT[k] * 1e9))))
+            g.append((G_DEPTH, depth_message(k, COLOUR_T[k] + round(DEPTH_DT[k] * 1e9), depth_fn)))
         if AERIAL_DT[k] is not None:
             a.append((A_COLOR, compressed(COLOUR_T[k] + round(AERIAL_DT[k] * 1e9) + shift,
                                           "rgb8; jpeg compressed bgr8", jpeg(rgb_of(k, aerial=True)))))
@@ -323,6 +323,12 @@ def test_corrupt_messages_are_counted_skips(tmp_path, capsys):
     assert "corrupt colour image" in out.out and "corrupt depth image" in out.out
     assert "corrupt race1 image" in out.out
     assert check_dataset(tmp_path / "ds") == []
+
+
+def test_depth_not_in_mm_is_flagged(tmp_path, capsys):
+    bags = make_bags(tmp_path / "bags", depth_fn=lambda k: depth_of(k) // 1000)  # metres as integers
+    assert run_import(bags, tmp_path / "ds") == 0
+    assert "is the depth topic in millimetres?" in capsys.readouterr().err
 
 
 def test_32bit_inverse_depth_is_converted_to_mm(tmp_path):

@@ -171,6 +171,7 @@ class SequenceSummary:
     size_mismatch: int = 0
     corrupt_aerial: int = 0
     aerial_written: int = 0
+    depth_median_mm: float | None = None  # of the first written frame: a check that depth is in mm
 
     def pairing(self) -> dict:
         keys = ("colour_images", "strided_out", "unreadable_stamp", "no_depth", "no_ground_pose", "planned",
@@ -709,6 +710,8 @@ def _write_sequence(writer: DatasetWriter, scan: SequenceScan, plans: list[Frame
             s.aerial_written += opts.aerial in agents
             writer.write_frame(scan.name, plan.index, plan.ground_ns / 1e9, agents)
             s.written += 1
+            if s.depth_median_mm is None:
+                _check_depth_units(writer, scan.name, opts.ground, plan, s)
         bar.update(1)
 
     executor = ThreadPoolExecutor(workers) if workers else _Inline()
@@ -735,6 +738,23 @@ def _write_sequence(writer: DatasetWriter, scan: SequenceScan, plans: list[Frame
         g.stream.close()
         a.stream.close()
     timings["read"] = timings.get("read", 0.0) + t_read
+
+
+#: medians of indoor/outdoor RealSense depth in millimetres fall well inside this range; outside it the
+#: depth is probably in other units (CoPeD does not document them; mm is the RealSense default).
+PLAUSIBLE_MEDIAN_MM = (150.0, 20_000.0)
+
+
+def _check_depth_units(writer: DatasetWriter, seq: str, ground: str, plan: FramePlan, s: SequenceSummary) -> None:
+    from tqdm import tqdm
+
+    depth = read_png(image_path(writer.root, seq, ground, "depth", f"{plan.index:06d}"), "depth")
+    valid = depth[depth > 0]
+    s.depth_median_mm = float(np.median(valid)) if valid.size else 0.0
+    lo, hi = PLAUSIBLE_MEDIAN_MM
+    if not lo <= s.depth_median_mm <= hi:
+        tqdm.write(f"{seq}: warning: median depth of frame {plan.index} is {s.depth_median_mm:g} (as mm); expected "
+                   f"{lo:g}..{hi:g} mm — is the depth topic in millimetres?", file=sys.stderr)
 
 
 def format_summary(report: ImportReport, max_dt: float, ground: str, aerial: str) -> str:
