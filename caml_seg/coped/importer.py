@@ -586,11 +586,11 @@ def import_coped(opts: ImportOptions, log: Callable[[str], None] = print) -> Imp
     # plan
     classes = UNLABELED_CLASSES
     class_map = None
+    if opts.labels is not None and not Path(opts.labels).is_dir():
+        raise DataError(opts.labels, "labels folder does not exist")
     if opts.classes is not None:
         class_map = Path(opts.classes)
     elif opts.labels is not None:
-        if not Path(opts.labels).is_dir():
-            raise DataError(opts.labels, "labels folder does not exist")
         class_map = find_class_map(Path(opts.labels))
     if class_map is not None:
         classes = load_class_map(class_map)
