@@ -10,7 +10,7 @@ def register(subparsers):
     p.add_argument("--variant", required=True, choices=["fcn", "aml", "caml", "prefusion"])
     p.add_argument("--num-classes", type=int, default=None,
                    help="classes of the head (default: the synthetic worlds' class table)")
-    p.add_argument("--decoder", choices=["fcn32s", "fcn8s"], default="fcn32s",
+    p.add_argument("--decoder", choices=["fcn32s", "fcn16s", "fcn8s", "fcn4s"], default="fcn32s",
                    help="decoder head (default: the paper's fcn32s)")
     p.add_argument("--json", action="store_true", help='print {"variant": V, "params": {"teacher": N, "student": N}}')
     return p

@@ -8,7 +8,7 @@ HELP = "train a variant: the teacher, then the student distilled from it"
 EPILOG = """\
 Settings are layered: the CPU-sized default preset (or --preset paper) < --config FILE <
 the options above < key=value overrides. Keys include epochs, teacher_epochs, student_epochs,
-batch_size, lr, size, seed, workers, decoder (fcn32s|fcn8s), temperature, alpha,
+batch_size, lr, size, seed, workers, decoder (fcn32s|fcn16s|fcn8s|fcn4s), temperature, alpha,
 agent_dropout, val_fraction, val_sequences, device, threads; see caml_seg/configs/default.yaml.
 An unknown key is an error.
 

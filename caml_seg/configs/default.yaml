@@ -20,7 +20,7 @@ seed: 0
 
 # inputs and model
 size: 96                 # square input side in pixels
-decoder: fcn8s           # fcn32s (the paper's) | fcn8s (adds the ego robot's stride-16/8 skips)
+decoder: fcn4s           # fcn32s (the paper's) | fcn16s | fcn8s | fcn4s (adds the ego robot's stride-16/8/4 skips)
 heads: 8                 # heads of the RGB↔depth cross-attention
 depth_max: 20.0          # metres mapped to 1 by the log depth normalisation (models/encoders.py)
 pretrained: null         # local torchvision ResNet-18 state dict for every encoder (also --pretrained)

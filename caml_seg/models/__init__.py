@@ -31,7 +31,8 @@ def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "f
                 depth_max: float = 20.0, pretrained=None) -> CollaborativeSegmenter:
     """The ``stage`` ("teacher" | "student") model of ``variant`` ("fcn" | "aml" | "caml" | "prefusion").
 
-    ``decoder`` is "fcn32s" (the paper's) or "fcn8s" (with ego skips, for small inputs);
+    ``decoder`` is "fcn32s" (the paper's) or "fcn16s"/"fcn8s"/"fcn4s" (with skips from the ego
+    robot's RGB encoder, for small inputs; see :mod:`caml_seg.models.decoder`);
     ``pretrained`` a local torchvision ResNet-18 state-dict file loaded into every encoder.
     """
     from caml_seg.errors import UsageError

@@ -23,8 +23,8 @@ from torch import nn
 
 from caml_seg.errors import DataError
 
-#: Output channels of each stage the encoder returns: stride 8, 16, 32.
-STAGE_CHANNELS = {"c3": 128, "c4": 256, "c5": 512}
+#: Output channels of each stage the encoder returns: stride 4, 8, 16, 32.
+STAGE_CHANNELS = {"c2": 64, "c3": 128, "c4": 256, "c5": 512}
 FEATURE_CHANNELS = STAGE_CHANNELS["c5"]
 
 
@@ -36,7 +36,7 @@ def normalize_depth(depth_m: torch.Tensor, depth_max: float) -> torch.Tensor:
 
 
 class ResNet18Encoder(nn.Module):
-    """torchvision ResNet-18 without its pooling and fc layers; returns stride 8, 16, 32 maps.
+    """torchvision ResNet-18 without its pooling and fc layers; returns stride 4, 8, 16, 32 maps.
 
     Parameter names equal torchvision's (``conv1.weight``, ``layer4.1.bn2.bias``...), so a
     torchvision state dict loads directly (see :func:`load_pretrained`).
@@ -53,11 +53,11 @@ class ResNet18Encoder(nn.Module):
         self.layer1, self.layer2, self.layer3, self.layer4 = net.layer1, net.layer2, net.layer3, net.layer4
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        c3 = self.layer2(self.layer1(x))
+        c2 = self.layer1(self.maxpool(self.relu(self.bn1(self.conv1(x)))))
+        c3 = self.layer2(c2)
         c4 = self.layer3(c3)
         c5 = self.layer4(c4)
-        return {"c3": c3, "c4": c4, "c5": c5}
+        return {"c2": c2, "c3": c3, "c4": c4, "c5": c5}
 
 
 def read_torchvision_state_dict(path: str | Path) -> dict[str, torch.Tensor]:

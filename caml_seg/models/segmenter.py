@@ -74,7 +74,7 @@ class CollaborativeSegmenter(nn.Module):
                 for r in self.agents for m in self.context_modalities if (r, m) in self.inputs
             })
             self.agent_fusion = nn.ModuleDict({QUERY_MODALITY: AgentFusion(self.agents, c)} if len(self.agents) > 1 else {})
-        self.decoder = FCNHead(c, num_classes, kind=decoder, skip_channels=(STAGE_CHANNELS["c4"], STAGE_CHANNELS["c3"]))
+        self.decoder = FCNHead(c, num_classes, kind=decoder, skip_channels=STAGE_CHANNELS)
 
     # ----------------------------------------------------------------------------- encoding
 
@@ -98,7 +98,7 @@ class CollaborativeSegmenter(nn.Module):
                 p = torch.ones(b, dtype=torch.bool, device=ref.device)
             p = p.to(device=ref.device, dtype=torch.bool).reshape(b)
             masks[(r, m)] = p
-            keep = (r, m) == (EGO, QUERY_MODALITY) and self.decoder.kind == "fcn8s"
+            keep = self.decoder.skips if (r, m) == (EGO, QUERY_MODALITY) else ()
             n = int(p.sum())
             if n == 0:
                 feats[(r, m)] = self._zeros(b, h, w, ref, keep)
@@ -115,21 +115,17 @@ class CollaborativeSegmenter(nn.Module):
                     full = v.new_zeros((b, *v.shape[1:]))
                     full[p] = v
                     out[k] = full
-            feats[(r, m)] = out if keep else {"c5": out["c5"]}
+            feats[(r, m)] = {k: out[k] for k in ("c5", *keep)}
         return feats, masks
 
-    def _zeros(self, b, h, w, ref, keep):
-        # the shapes a ResNet produces for an (h, w) input: ceil-halving five times for c5
-        sizes = {}
-        hh, ww = h, w
-        for stride in (2, 4, 8, 16, 32):
+    @staticmethod
+    def _zeros(b, h, w, ref, keep):
+        # the shapes a ResNet produces for an (h, w) input: each stride-2 step rounds up
+        sizes, hh, ww = {}, h, w
+        for level in range(1, 6):
             hh, ww = (hh + 1) // 2, (ww + 1) // 2
-            sizes[stride] = (hh, ww)
-        z = {"c5": ref.new_zeros((b, STAGE_CHANNELS["c5"], *sizes[32]))}
-        if keep:
-            z["c4"] = ref.new_zeros((b, STAGE_CHANNELS["c4"], *sizes[16]))
-            z["c3"] = ref.new_zeros((b, STAGE_CHANNELS["c3"], *sizes[8]))
-        return z
+            sizes[f"c{level}"] = (hh, ww)
+        return {k: ref.new_zeros((b, STAGE_CHANNELS[k], *sizes[k])) for k in ("c5", *keep)}
 
     # ----------------------------------------------------------------------------- fusion
 
@@ -168,7 +164,7 @@ class CollaborativeSegmenter(nn.Module):
         feats, masks = self._encode(inputs, present, ref)
         x = self.fuse({k: v["c5"] for k, v in feats.items()}, masks)
         ego = feats[(EGO, QUERY_MODALITY)]
-        return self.decoder(x, out_size=tuple(ref.shape[-2:]), skips=ego if self.decoder.kind == "fcn8s" else None)
+        return self.decoder(x, out_size=tuple(ref.shape[-2:]), skips=ego)
 
     # ----------------------------------------------------------------------------- helpers
 

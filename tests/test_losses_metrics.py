@@ -1,0 +1,124 @@
+"""kd_loss, cross_entropy and ConfusionMatrix against values worked out by hand."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from caml_seg.losses import cross_entropy, kd_loss
+from caml_seg.metrics import ConfusionMatrix, format_table, json_safe
+
+LN3 = math.log(3.0)
+
+
+def _pixels(*logits):
+    """(1, C, 1, N) logits from N per-pixel class-score lists."""
+    return torch.tensor(logits, dtype=torch.float64).T[None, :, None, :].clone()
+
+
+def test_kd_loss_matches_hand_computation_and_skips_ignored_pixels():
+    # pixel a: student uniform, teacher (at T=2) softmax [3/4, 1/4], label 0
+    # pixel b: student (at T=2) softmax [1/4, 3/4], teacher uniform, label 1
+    # pixel c: ignored, with extreme logits that would dominate if it counted
+    s = _pixels([0.0, 0.0], [0.0, 2 * LN3], [100.0, -100.0])
+    t = _pixels([2 * LN3, 0.0], [0.0, 0.0], [-100.0, 100.0])
+    target = torch.tensor([[[0, 1, 255]]])
+    kl_a = 0.75 * math.log(0.75 / 0.5) + 0.25 * math.log(0.25 / 0.5)
+    kl_b = 0.5 * math.log(0.5 / 0.25) + 0.5 * math.log(0.5 / 0.75)
+    ce_a = math.log(2.0)  # -log(1/2)
+    ce_b = math.log(10 / 9)  # softmax([0, 2 ln 3]) = [1/10, 9/10]
+    alpha, temp = 0.5, 2.0
+    expected = (1 - alpha) * (ce_a + ce_b) / 2 + alpha * temp**2 * (kl_a + kl_b) / 2
+    got = kd_loss(s, t, target, temperature=temp, alpha=alpha)
+    assert float(got) == pytest.approx(expected, rel=1e-6)
+    # defaults are the paper's T = 4, α = 0.9
+    kl_a4 = _kl([0.5 * LN3, 0.0], [0.0, 0.0])
+    kl_b4 = _kl([0.0, 0.0], [0.0, 0.5 * LN3])
+    expected4 = 0.1 * (ce_a + ce_b) / 2 + 0.9 * 16 * (kl_a4 + kl_b4) / 2
+    assert float(kd_loss(s, t, target)) == pytest.approx(expected4, rel=1e-6)
+
+
+def _kl(teacher_scaled, student_scaled):
+    pt = [math.exp(x) / sum(math.exp(y) for y in teacher_scaled) for x in teacher_scaled]
+    ps = [math.exp(x) / sum(math.exp(y) for y in student_scaled) for x in student_scaled]
+    return sum(p * math.log(p / q) for p, q in zip(pt, ps))
+
+
+def test_kd_loss_limits():
+    s = _pixels([1.0, 0.0], [0.0, 3.0])
+    target = torch.tensor([[[0, 1]]])
+    ce = (math.log(1 + math.exp(-1.0)) + math.log(1 + math.exp(-3.0))) / 2
+    # identical teacher: the KL term vanishes; α = 0: plain cross-entropy
+    assert float(kd_loss(s, s.clone(), target, alpha=0.9)) == pytest.approx(0.1 * ce, rel=1e-6)
+    assert float(kd_loss(s, s * 0, target, alpha=0.0)) == pytest.approx(ce, rel=1e-6)
+    assert float(cross_entropy(s, target)) == pytest.approx(ce, rel=1e-6)
+    # every pixel ignored: zero, not NaN, and still differentiable
+    s.requires_grad_(True)
+    loss = kd_loss(s, s.detach(), torch.full((1, 1, 2), 255))
+    loss.backward()
+    assert loss.detach().item() == 0.0 and torch.all(s.grad == 0)
+
+
+def test_kd_loss_gradient_flows_to_student_only():
+    s = torch.randn(2, 3, 4, 4, requires_grad=True)
+    t = torch.randn(2, 3, 4, 4, requires_grad=True)
+    kd_loss(s, t, torch.randint(0, 3, (2, 4, 4))).backward()
+    assert s.grad is not None and t.grad is None
+
+
+def test_confusion_matrix_hand_values_with_ignore_and_absent_class():
+    # 4 classes; class 3 appears in neither prediction nor truth; the last pixel is ignored
+    target = torch.tensor([[0, 0, 1], [1, 2, 255]])
+    pred = torch.tensor([[0, 1, 1], [1, 0, 2]])
+    cm = ConfusionMatrix(4)
+    cm.update(pred, target)
+    r = cm.compute()
+    # TP = [1, 2, 0, 0]; truth counts [2, 2, 1, 0]; prediction counts [2, 3, 0, 0]
+    assert r["iou"][:3] == pytest.approx([1 / 3, 2 / 3, 0.0])
+    assert math.isnan(r["iou"][3])
+    assert r["miou"] == pytest.approx(1 / 3)
+    assert r["acc"][:3] == pytest.approx([0.5, 1.0, 0.0]) and math.isnan(r["acc"][3])
+    assert r["macc"] == pytest.approx(0.5)
+    assert r["aacc"] == pytest.approx(3 / 5)
+    assert cm.matrix.tolist() == [[1, 1, 0, 0], [0, 2, 0, 0], [1, 0, 0, 0], [0, 0, 0, 0]]
+
+
+def test_confusion_matrix_is_dataset_level_not_mean_of_images():
+    cm = ConfusionMatrix(2)
+    cm.update(torch.tensor([[0, 0, 0, 0]]), torch.tensor([[0, 0, 0, 1]]))  # image 1
+    cm.update(torch.tensor([[1]]), torch.tensor([[1]]))  # image 2
+    r = cm.compute()
+    # totals: TP0 = 3, FN1 = 1 (GT 1 predicted 0), TP1 = 1 → IoU0 = 3/4, IoU1 = 1/2
+    assert r["iou"] == pytest.approx([0.75, 0.5])
+    assert r["miou"] == pytest.approx(0.625)  # per-image mean would be ((3/4 + 0)/2 + 1)/2 = 0.6875
+
+
+def test_class_only_predicted_counts_as_zero_and_logits_are_accepted():
+    cm = ConfusionMatrix(4)
+    logits = torch.zeros(1, 4, 1, 2)
+    logits[0, 0, 0, 0] = 5.0  # pixel 0 → class 0
+    logits[0, 3, 0, 1] = 5.0  # pixel 1 → class 3, which the truth never has
+    cm.update(logits, torch.tensor([[[0, 0]]]))
+    r = cm.compute()
+    assert r["iou"][0] == pytest.approx(0.5) and r["iou"][3] == 0.0
+    assert math.isnan(r["iou"][1]) and math.isnan(r["iou"][2])
+    assert r["miou"] == pytest.approx(0.25)
+    assert math.isnan(r["acc"][3]) and r["macc"] == pytest.approx(0.5)
+
+
+def test_confusion_matrix_rejects_out_of_range_ids():
+    with pytest.raises(ValueError, match="outside"):
+        ConfusionMatrix(3).update(torch.tensor([0, 1]), torch.tensor([0, 7]))
+
+
+def test_table_prints_percentages_and_nan():
+    cm = ConfusionMatrix(3)
+    cm.update(torch.tensor([0, 1, 1]), torch.tensor([0, 1, 0]))
+    r = cm.compute()  # IoU = [1/2, 1/2, nan]
+    table = format_table(r, ["floor", "wall", "door"])
+    rows = {line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| ")}
+    assert "50.00" in rows["floor"] and "nan" in rows["door"]
+    assert "66.67" in table  # aAcc = 2/3
+    assert json_safe(r)["iou"][2] is None

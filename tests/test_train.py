@@ -1,0 +1,167 @@
+"""Training end to end on the tiny two-robot world: every variant learns, runs are complete,
+configs are strict, and a two-robot student still works on the ground robot alone."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from caml_seg.cli import main
+from caml_seg.data.torch_dataset import SegmentationDataset, collate
+from caml_seg.losses import cross_entropy
+from caml_seg.metrics import ConfusionMatrix
+from caml_seg.models import VARIANTS, build_model, load_checkpoint, stages_of
+from caml_seg.train import preset_config
+
+TINY = ["size=64", "batch_size=4", "workers=0", "progress=false"]
+EPOCHS = 3
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_dataset, tmp_path_factory):
+    """Train each variant once (lazily) and hand out its run folder."""
+    root = tmp_path_factory.mktemp("runs")
+    done = {}
+
+    def get(variant):
+        if variant not in done:
+            out = root / variant
+            rc = main(["train", "--variant", variant, "--data", str(tiny_dataset), "--out", str(out),
+                       f"epochs={EPOCHS}", *TINY])
+            assert rc == 0
+            done[variant] = out
+        return done[variant]
+
+    return get
+
+
+def majority_baseline_miou(data, train_seqs, val_seqs):
+    """mIoU of predicting the most frequent training class everywhere, counted by hand."""
+    def labels(seqs):
+        ds = SegmentationDataset(data, sequences=seqs, size=64, roles=("ground",), modalities=("rgb",))
+        lab = np.stack([ds[i]["label"].numpy() for i in range(len(ds))])
+        return lab[lab != 255]
+    train, val = labels(train_seqs), labels(val_seqs)
+    majority = np.bincount(train).argmax()
+    present = np.unique(val)
+    # predicting one class everywhere: its IoU is its share of the pixels, every other class 0
+    return float(np.mean(val == majority)) / len(present)
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_every_variant_trains_and_beats_the_majority_baseline(variant, runs, tiny_dataset):
+    run = runs(variant)
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    split = cfg["run"]["split"]
+    baseline = majority_baseline_miou(tiny_dataset, split["train"], split["val"])
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    for stage in stages_of(variant):
+        best = max(x["val_miou"] for x in lines if x["stage"] == stage)
+        assert best > baseline + 0.2, (stage, best, baseline)
+        assert [x["epoch"] for x in lines if x["stage"] == stage] == list(range(1, EPOCHS + 1))
+    result = json.loads((run / "eval.json").read_text())
+    assert result["miou"] > baseline + 0.2
+    assert result["variant"] == variant and result["classes"] == ["floor", "wall", "box", "person"]
+
+
+def test_run_folder_is_complete_and_checkpoints_load_safely(runs):
+    run = runs("caml")
+    for name in ("config.yaml", "teacher.pt", "student.pt", "metrics.jsonl", "eval.json"):
+        assert (run / name).is_file(), name
+    for name in ("teacher.pt", "student.pt", "teacher_last.pt", "student_last.pt"):
+        ckpt = torch.load(run / name, map_location="cpu", weights_only=True)
+        assert ckpt["format"] == "caml-seg-checkpoint" and ckpt["size"] == 64
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    assert set(preset_config("default")) <= set(cfg)  # every setting, resolved
+    assert cfg["epochs"] == EPOCHS and cfg["size"] == 64 and cfg["variant"] == "caml"
+    split = cfg["run"]["split"]
+    assert split["by"] == "sequence" and split["val"] == ["seq_002"]
+    assert not set(split["train"]) & set(split["val"])
+    # the loading API others use: a run folder gives its deployed student
+    model, info = load_checkpoint(run)
+    assert info["variant"] == "caml" and info["stage"] == "student" and info["size"] == 64
+    assert info["inputs"] == [("ground", "rgb"), ("aerial", "rgb")]
+    assert [c["name"] for c in info["classes"]] == ["floor", "wall", "box", "person"]
+    ds = SegmentationDataset(cfg["data"], sequences=["seq_002"], size=64)
+    b = collate([ds[0], ds[1]])
+    with torch.no_grad():
+        assert model(b["inputs"], b["present"]).shape == (2, 4, 64, 64)
+
+
+def test_two_robot_student_evaluates_on_the_ground_robot_alone(runs, tiny_dataset, tmp_path):
+    run = runs("caml")
+    both, alone = tmp_path / "both.json", tmp_path / "alone.json"
+    assert main(["eval", str(run), "--data", str(tiny_dataset), "--json", str(both), "--quiet"]) == 0
+    assert main(["eval", str(run), "--data", str(tiny_dataset), "--agents", "ground", "--json", str(alone),
+                 "--quiet"]) == 0
+    a, b = json.loads(alone.read_text()), json.loads(both.read_text())
+    assert a["agents"] == ["ground"] and a["modalities"] == ["rgb"] and b["agents"] == ["ground", "aerial"]
+    assert 0.0 <= a["miou"] <= 1.0 and len(a["iou"]) == 4
+    assert a["iou"] != b["iou"]  # the drone's view made a difference
+    # agent names work as well as roles, and the ego robot cannot be left out
+    assert main(["eval", str(run), "--data", str(tiny_dataset), "--agents", "ground,drone", "--json",
+                 str(tmp_path / "names.json"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "names.json").read_text())["iou"] == b["iou"]
+    assert main(["eval", str(run), "--data", str(tiny_dataset), "--agents", "drone", "--quiet"]) == 2
+    assert main(["eval", str(run), "--data", str(tiny_dataset), "--modalities", "depth", "--quiet"]) == 2
+    # the teacher, given only RGB, runs too (depth marked absent)
+    assert main(["eval", str(run / "teacher.pt"), "--data", str(tiny_dataset), "--modalities", "rgb",
+                 "--json", str(tmp_path / "t.json"), "--quiet"]) == 0
+
+
+def test_a_model_overfits_eight_frames(tiny_dataset):
+    torch.manual_seed(0)
+    ds = SegmentationDataset(tiny_dataset, sequences=["seq_000"], size=64, roles=("ground",), modalities=("rgb",))
+    b = collate([ds[i] for i in range(8)])
+    model = build_model("fcn", "student", ds.num_classes, decoder="fcn4s")
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(80):
+        loss = cross_entropy(model(b["inputs"], b["present"]), b["label"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    cm = ConfusionMatrix(ds.num_classes)
+    with torch.no_grad():
+        cm.update(model(b["inputs"], b["present"]), b["label"])
+    assert cm.compute()["miou"] >= 0.9
+
+
+def test_unknown_key_and_bad_values_exit_2_naming_the_key(tiny_dataset, tmp_path, capsys):
+    args = ["train", "--variant", "fcn", "--data", str(tiny_dataset), "--out", str(tmp_path / "r")]
+    assert main([*args, "epohcs=3"]) == 2
+    assert "epohcs" in capsys.readouterr().err
+    assert main([*args, "lr=fast"]) == 2
+    assert "lr" in capsys.readouterr().err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("batch_size: 4\nlearning_rate: 0.1\n")
+    assert main([*args, "--config", str(bad)]) == 2
+    assert "learning_rate" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_config_file_resume_and_teacher_reuse(runs, tiny_dataset, tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("epochs: 1\nbatch_size: 8\nsize: 64\nworkers: 0\nprogress: false\n")
+    out = tmp_path / "fcn"
+    base = ["train", "--variant", "fcn", "--data", str(tiny_dataset), "--out", str(out), "--config", str(cfg)]
+    assert main(base) == 0
+    assert main(base) == 2  # a non-empty run folder is never overwritten
+    assert main(["train", "--out", str(out), "--resume", "epochs=2"]) == 0
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == [1, 2]
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["epochs"] == 2 and saved["batch_size"] == 8  # the file's settings, then the override
+    # a student distilled from an existing teacher: only the student stage runs
+    teacher = runs("aml") / "teacher.pt"
+    s_out = tmp_path / "aml-student"
+    assert main(["train", "--variant", "aml", "--data", str(tiny_dataset), "--out", str(s_out), "--teacher",
+                 str(teacher), "--config", str(cfg)]) == 0
+    lines = [json.loads(x) for x in (s_out / "metrics.jsonl").read_text().splitlines()]
+    assert {x["stage"] for x in lines} == {"student"} and (s_out / "teacher.pt").is_file()
+    assert main(["train", "--variant", "caml", "--data", str(tiny_dataset), "--out", str(tmp_path / "x"),
+                 "--teacher", str(teacher), "--config", str(cfg)]) == 2  # an aml teacher cannot teach caml
