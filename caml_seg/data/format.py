@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import fpng
 import numpy as np
 
 from caml_seg.errors import DataError
@@ -46,8 +47,8 @@ IMAGE_KEYS = {
     "clean_rgb": ("rgb", True),
     "clean_depth": ("depth", True),
 }
-#: Fast lossless PNG: zlib level 1 with run-length matching and the "sub" filter encodes a noisy
-#: 224² RGB image about 1.6× (depth 2.5×) faster than level 1 alone, with slightly smaller files.
+#: libpng settings for depth and labels: zlib level 1 with run-length matching and the "sub" filter
+#: encodes a noisy 224² depth image about 2.5× faster than level 1 alone, with slightly smaller files.
 PNG_PARAMS = [
     cv2.IMWRITE_PNG_COMPRESSION, 1,
     cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
@@ -76,10 +77,14 @@ def mm_to_depth(depth_mm: np.ndarray) -> np.ndarray:
 
 
 def encode_png(image: np.ndarray) -> bytes:
-    """PNG bytes of an RGB uint8 (H, W, 3), or a single-channel uint8/uint16 (H, W) image."""
+    """PNG bytes of an RGB uint8 (H, W, 3), or a single-channel uint8/uint16 (H, W) image.
+
+    RGB goes through fpng (lossless, about 9x faster than libpng at level 1 on a noisy image,
+    files about 14% larger); fpng writes only 8-bit colour, so depth and labels use libpng.
+    """
     img = np.ascontiguousarray(image)
-    if img.ndim == 3 and img.shape[2] == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    if img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8:
+        return fpng.from_ndarray(img)
     ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
     if not ok:
         raise ValueError(f"could not encode image of shape {image.shape} and dtype {image.dtype} as PNG")
