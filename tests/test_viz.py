@@ -454,3 +454,19 @@ def test_saved_blueprint_asset_is_current(tmp_path):
     assert RrdReader(asset).blueprints()[0].application_id == "caml-seg"
     assert blueprint_view_names(asset) == blueprint_view_names(tmp_path / "now.rbl")
     assert {"ground · rgb", "aerial · depth", "3D · image colours"} <= blueprint_view_names(asset)
+
+
+def test_predict_miou_over_the_frames_equals_caml_seg_eval(world):
+    """The running mIoU predict reports at the end is the dataset-level mIoU `caml-seg eval` computes."""
+    from caml_seg.data.format import DatasetReader
+    from caml_seg.evaluate import evaluate
+    from caml_seg.models import load_checkpoint
+    from caml_seg.viz.stream import NamedModel, stream
+
+    model, info = load_checkpoint(world / "fcn.pt")
+    reader = DatasetReader(world / "ds")
+    rec = rr.RecordingStream("caml-seg", default_enabled=False)
+    stats = stream(rec, reader, reader.sequences, size=64, models=[NamedModel("fcn", model, info)], point_stride=0)
+    result = evaluate(world / "fcn.pt", world / "ds", workers=0, device="cpu", progress=False)[0]
+    assert stats.labeled == len(SEQS) * FRAMES - 1
+    assert stats.miou["fcn"] == pytest.approx(result["miou"], abs=1e-6)

@@ -67,12 +67,15 @@ def forward_only(reader, size: int, models, frames: int) -> list[float]:
 
 
 def run(size: int = 224, frames: int = 20, rounds: int = 2, warmup: int = 3, variants=("fcn", "caml"),
-        point_stride: int = 2) -> dict:
+        point_stride: int = 2, threads: int | None = None) -> dict:
     """Medians over ``rounds`` alternating runs of ``frames`` frames with and without logging, so
-    that other load on the machine hits both alike."""
+    that other load on the machine hits both alike, and the process's CPU time (all threads,
+    Rerun's encoder and writer included), which other load hardly changes."""
     import rerun as rr
     import torch
 
+    if threads:
+        torch.set_num_threads(threads)
     from caml_seg.data.format import DatasetReader
     from caml_seg.models import build_model
     from caml_seg.viz.blueprint import APP_ID, default_blueprint
@@ -92,25 +95,31 @@ def run(size: int = 224, frames: int = 20, rounds: int = 2, warmup: int = 3, var
         forward_only(reader, size, models, warmup)  # warm up oneDNN, allocators, caches
         stream(rec, reader, reader.sequences, size=size, max_frames=warmup, models=models, point_stride=point_stride)
         base, loop, fwd, log = [], [], [], []
+        cpu_base = cpu_loop = 0.0
         logged_frames = warmup
         for _ in range(rounds):
+            c = time.process_time()
             base += forward_only(reader, size, models, frames)
+            cpu_base += time.process_time() - c
             rec.flush()
             marks = [time.perf_counter()]
+            c = time.process_time()
             stats = stream(rec, reader, reader.sequences, size=size, max_frames=frames, models=models,
                            point_stride=point_stride, progress=lambda _, m=marks: m.append(time.perf_counter()))
             rec.flush()  # the writer's backlog is this run's cost: it lands on its last frame
+            cpu_loop += time.process_time() - c
             marks[-1] = time.perf_counter()
             loop += [b - a for a, b in zip(marks[:-1], marks[1:], strict=True)]
             logged_frames += stats.frames
             fwd += [f for _, f, _ in stats.per_frame]
             log += [g for _, _, g in stats.per_frame]
         sink.close()
+        n = frames * rounds
         forward, logging = float(np.median(fwd)), float(np.median(log))
         without, with_ = float(np.median(base)), float(np.median(loop))
         return {
             "size": size,
-            "frames": frames * rounds,
+            "frames": n,
             "variants": list(variants),
             "point_stride": point_stride,
             "threads": torch.get_num_threads(),
@@ -121,6 +130,9 @@ def run(size: int = 224, frames: int = 20, rounds: int = 2, warmup: int = 3, var
             "loop_ms_frame_without_logging": 1000 * without,
             "loop_ms_frame_with_logging": 1000 * with_,
             "end_to_end_overhead_pct": 100 * (with_ - without) / without,
+            "cpu_ms_frame_without_logging": 1000 * cpu_base / n,
+            "cpu_ms_frame_with_logging": 1000 * cpu_loop / n,
+            "cpu_overhead_pct": 100 * (cpu_loop - cpu_base) / cpu_base,
             "rrd_bytes_per_frame": rrd.stat().st_size / logged_frames,
             "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         }
@@ -134,9 +146,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=2, help="alternating rounds with and without logging (default 2)")
     p.add_argument("--variants", default="fcn,caml", help="comma-separated student variants (default fcn,caml)")
     p.add_argument("--point-stride", type=int, default=2)
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's own choice)")
     p.add_argument("--json", metavar="FILE", help="also write the result as JSON")
     args = p.parse_args(argv)
-    r = run(args.size, args.frames, args.rounds, variants=tuple(args.variants.split(",")), point_stride=args.point_stride)
+    r = run(args.size, args.frames, args.rounds, variants=tuple(args.variants.split(",")), point_stride=args.point_stride,
+            threads=args.threads)
     print(f"{r['frames']} frames at {r['size']}x{r['size']}, models {', '.join(r['variants'])}, "
           f"point stride {r['point_stride']}, {r['threads']} torch threads on {r['cpus']} CPUs")
     print(f"  model forward        {r['forward_ms_frame']:8.1f} ms/frame")
@@ -145,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  loop without logging {r['loop_ms_frame_without_logging']:8.1f} ms/frame")
     print(f"  loop with logging    {r['loop_ms_frame_with_logging']:8.1f} ms/frame  "
           f"(+{r['end_to_end_overhead_pct']:.1f}% end to end)")
+    print(f"  CPU, all threads     {r['cpu_ms_frame_without_logging']:8.1f} -> {r['cpu_ms_frame_with_logging']:.1f} ms/frame"
+          f"  (+{r['cpu_overhead_pct']:.1f}% with logging)")
     print(f"  recording size       {r['rrd_bytes_per_frame'] / 1e6:8.2f} MB/frame")
     print(f"  (medians per frame; 1-min load average at the end {r['load_average']:.1f})")
     if args.json:

@@ -213,7 +213,11 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
         if strips_dir is not None:
             tiles = strip_tiles(frame, lut, preds, errors, mious)
             if tiles:
-                img = st.render_strip(tiles, reader.info.classes, caption=f"{frame.sequence}  frame {frame.index}")
+                shown_ids = set()
+                for img in [*preds.values(), *(a.label for a in frame.agents.values() if a.label is not None)]:
+                    shown_ids.update(np.unique(img).tolist())
+                legend = [c for c in reader.info.classes if c["id"] in shown_ids] or reader.info.classes
+                img = st.render_strip(tiles, legend, caption=f"{frame.sequence}  frame {frame.index}")
                 st.write_png(Path(strips_dir) / f"{frame.sequence}_{frame.index:06d}.png", img)
             stats.strips_s += time.perf_counter() - t4
         stats.frames += 1

@@ -86,7 +86,8 @@ def legend(classes: Sequence[dict], width: int, scale: float = 0.45) -> np.ndarr
 
 def render_strip(tiles: Sequence[tuple[str, np.ndarray]], classes: Sequence[dict], tile: int = 192,
                  caption: str | None = None) -> np.ndarray:
-    """One row of titled tiles (each RGB uint8, shown ``tile`` pixels high), then the legend."""
+    """One row of titled tiles (each RGB uint8, shown ``tile`` pixels high), then the legend of
+    ``classes`` (the caller passes those that appear)."""
     scale = 0.5
     (_, th), _ = cv2.getTextSize("Ag", FONT, scale, 1)
     title_h, gap = th + 12, 4
