@@ -470,3 +470,31 @@ def test_predict_miou_over_the_frames_equals_caml_seg_eval(world):
     result = evaluate(world / "fcn.pt", world / "ds", workers=0, device="cpu", progress=False)[0]
     assert stats.labeled == len(SEQS) * FRAMES - 1
     assert stats.miou["fcn"] == pytest.approx(result["miou"], abs=1e-6)
+
+
+def test_view_of_coped_like_data_uses_roles_and_clears_a_dropped_robot(tmp_path):
+    """CoPeD-style: agent names wanda/race1, a drone with RGB only that drops frame 1."""
+    agents = [{"name": "wanda", "role": "ground", "modalities": ["rgb", "depth"]},
+              {"name": "race1", "role": "aerial", "modalities": ["rgb"]}]
+    w = DatasetWriter(tmp_path / "ds", name="coped-like", source="coped", classes=CLASSES, agents=agents,
+                      ego="wanda", sequences=["HOUSEA"])
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        frame = {"wanda": {"stamp": i / 30, "K": intrinsics(40, 30), "T_world_cam": ground_pose(i),
+                           "rgb": rng.integers(0, 256, (30, 40, 3), dtype=np.uint8),
+                           "depth": np.full((30, 40), 1500, np.uint16)}}
+        if i != 1:
+            frame["race1"] = {"stamp": i / 30 + 0.004, "K": intrinsics(40, 30), "T_world_cam": drone_pose(i),
+                              "rgb": rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)}
+        w.write_frame("HOUSEA", i, i / 30, frame)
+    rrd = tmp_path / "coped.rrd"
+    assert main(["view", str(tmp_path / "ds"), "--rerun", f"save:{rrd}", "--quiet"]) == 0
+    rows = read_rrd(rrd)
+    assert "/wanda/rgb" not in rows and "/race1/rgb" not in rows
+    for e in ("/aerial/rgb", "/world/aerial/camera"):
+        kinds = [(r["frame"], "clear" if r.get("Clear:is_recursive") else "data") for r in rows[e]]
+        assert kinds == [(0, "data"), (1, "clear"), (2, "data")], (e, kinds)
+    assert "/world/aerial/points/rgb" not in rows  # no depth, no cloud
+    assert [r["frame"] for r in rows["/world/ground/points/rgb"]] == [0, 1, 2]
+    names = blueprint_view_names(rrd)
+    assert {"ground (wanda) · rgb", "aerial (race1) · rgb"} <= names
