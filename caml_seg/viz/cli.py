@@ -39,8 +39,12 @@ def add_rerun_args(p: argparse.ArgumentParser, required: bool = True) -> None:
 
 
 def check_counts(args) -> None:
+    if args.every < 1:
+        raise UsageError(f"--every must be at least 1, got {args.every}")
     if args.max_frames is not None and args.max_frames < 1:
         raise UsageError(f"--max-frames must be at least 1, got {args.max_frames}")
+    if args.strips and Path(args.strips).exists() and not Path(args.strips).is_dir():
+        raise UsageError(f"--strips {args.strips}: exists and is not a folder")
     if args.point_stride < 0:
         raise UsageError(f"--point-stride must be 0 or more, got {args.point_stride}")
     if getattr(args, "size", None) is not None and args.size < 8:
