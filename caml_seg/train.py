@@ -406,6 +406,16 @@ class Stage:
             return kd_loss(logits, t_logits, batch["label"], temperature=self.cfg["temperature"],
                            alpha=self.cfg["alpha"])
 
+    def step(self, batch: dict) -> tuple[float, int]:
+        """One optimisation step on a collated batch; returns (loss, frames)."""
+        batch = to_device(batch, self.device, self.channels_last)
+        loss = self.loss(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        return float(loss.detach()), int(batch["label"].shape[0])
+
     def train_epoch(self, epoch: int) -> dict:
         from tqdm import tqdm
 
@@ -416,14 +426,8 @@ class Stage:
         bar = tqdm(self.train_loader, desc=f"{self.name} {epoch + 1}/{self.epochs}", unit="batch",
                    disable=not self.cfg["progress"], leave=False, dynamic_ncols=True, file=sys.stderr)
         for batch in bar:
-            batch = to_device(batch, self.device, self.channels_last)
-            loss = self.loss(batch)
-            self.optimizer.zero_grad(set_to_none=True)
-            self.scaler.scale(loss).backward()
-            self.scaler.step(self.optimizer)
-            self.scaler.update()
-            n = batch["label"].shape[0]
-            total += float(loss.detach()) * n
+            loss, n = self.step(batch)
+            total += loss * n
             frames += n
             bar.set_postfix(loss=f"{total / frames:.3f}", fps=f"{frames / (time.perf_counter() - t0):.1f}")
         bar.close()

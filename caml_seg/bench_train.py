@@ -1,0 +1,128 @@
+"""Does training wait for data? Training frames/s with the real pipeline vs tensors in memory.
+
+    python -m caml_seg.bench_train [--data DIR] [--variants fcn,caml] [--size 96] [--batch-size 16]
+                                   [--steps 6] [--rounds 2] [--workers 1] [--json FILE]
+
+For every variant and stage it builds the stage exactly as ``caml-seg train`` does (same model,
+optimiser, loss — distillation with the teacher's forward pass in the student stage — and the
+same DataLoader over PNGs on disk), then times ``steps`` optimisation steps
+
+* ``pipeline``: batches drawn from the DataLoader while training (decode, resize, collate,
+  worker hand-over all included), and
+* ``memory``: the same number of steps on batches collated beforehand and held in memory,
+
+alternating the two ``rounds`` times so that a change in machine load hits both alike.
+``pipeline_cost`` = 1 − pipeline/memory frames/s: the share of training time spent waiting on
+data (target < 10 %). Uses the default dataset when ``--data`` is not given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _forever(loader):
+    while True:
+        yield from loader
+
+
+def _timed_steps(stage, batches) -> tuple[float, int]:
+    t0 = time.perf_counter()
+    frames = 0
+    for batch in batches:
+        _, n = stage.step(batch)
+        frames += n
+    return time.perf_counter() - t0, frames
+
+
+def bench_stage(variant: str, stage_name: str, data: Path, cfg: dict, steps: int, rounds: int) -> dict:
+    import torch
+
+    from caml_seg.data.torch_dataset import SegmentationDataset
+    from caml_seg.models import build_model
+    from caml_seg.train import Stage, select_device, stage_needs
+
+    device = select_device(cfg["device"])
+    roles, mods = stage_needs(variant, stage_name)
+    ds = SegmentationDataset(data, size=cfg["size"], roles=roles, modalities=mods)
+    teacher = None
+    if stage_name == "student" and variant != "fcn":
+        teacher = build_model(variant, "teacher", ds.num_classes, decoder=cfg["decoder"]).to(device).eval()
+    with tempfile.TemporaryDirectory() as tmp:
+        stage = Stage(stage_name, dict(cfg, variant=variant), Path(tmp), ds, ds, ds.classes, device, teacher=teacher)
+        stage.model.train()
+        loader_iter = _forever(stage.train_loader)  # workers start here, as in an epoch
+        in_memory = [next(loader_iter) for _ in range(steps)]
+        _timed_steps(stage, in_memory[:2])  # warm-up: allocator, kernels, oneDNN primitives
+        # batches the workers prefetched while the memory block ran came for free: step past them
+        queued = cfg["workers"] * 4 if cfg["workers"] > 0 else 0
+        pipe_s = mem_s = 0.0
+        pipe_n = mem_n = 0
+        for _ in range(rounds):
+            for _ in range(queued):
+                next(loader_iter)
+            dt, n = _timed_steps(stage, (next(loader_iter) for _ in range(steps)))
+            pipe_s, pipe_n = pipe_s + dt, pipe_n + n
+            dt, n = _timed_steps(stage, in_memory)
+            mem_s, mem_n = mem_s + dt, mem_n + n
+        del loader_iter
+    pipe, mem = pipe_n / pipe_s, mem_n / mem_s
+    return {"variant": variant, "stage": stage_name, "size": cfg["size"], "batch_size": cfg["batch_size"],
+            "workers": cfg["workers"], "steps": steps * rounds, "threads": torch.get_num_threads(),
+            "pipeline_frames_per_s": pipe, "memory_frames_per_s": mem, "pipeline_cost": 1.0 - pipe / mem}
+
+
+def main(argv=None) -> int:
+    from caml_seg.models import VARIANTS, stages_of
+    from caml_seg.train import preset_config, select_device
+
+    p = argparse.ArgumentParser(prog="python -m caml_seg.bench_train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", help="dataset folder (default: the embedded default dataset)")
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--size", type=int, help="input side (default: the default preset's)")
+    p.add_argument("--batch-size", type=int, help="(default: the default preset's)")
+    p.add_argument("--workers", type=int, help="DataLoader workers (default: the default preset's)")
+    p.add_argument("--steps", type=int, default=6, help="steps per timed block")
+    p.add_argument("--rounds", type=int, default=2, help="pipeline/memory alternations")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--json", help="write the rows to this file")
+    args = p.parse_args(argv)
+
+    cfg = preset_config("default")
+    cfg.update(progress=False, device=args.device, pretrained=None, agent_dropout=0.0)
+    for key in ("size", "batch_size", "workers"):
+        if getattr(args, key) is not None:
+            cfg[key] = getattr(args, key)
+    if args.data:
+        data = Path(args.data)
+    else:
+        from caml_seg.data.default import ensure_default_dataset
+
+        data = ensure_default_dataset()
+    rows = []
+    print(f"device {select_device(args.device)}, data {data}, {cfg['size']}², batch {cfg['batch_size']}, "
+          f"{cfg['workers']} worker(s)", flush=True)
+    print("| variant | stage | pipeline frames/s | memory frames/s | pipeline cost |")
+    print("|---|---|---:|---:|---:|", flush=True)
+    for variant in args.variants.split(","):
+        if variant not in VARIANTS:
+            print(f"unknown variant {variant!r}", file=sys.stderr)
+            return 2
+        for stage in stages_of(variant):
+            r = bench_stage(variant, stage, data, cfg, args.steps, args.rounds)
+            rows.append(r)
+            print(f"| {variant} | {stage} | {r['pipeline_frames_per_s']:.1f} | {r['memory_frames_per_s']:.1f} | "
+                  f"{100 * r['pipeline_cost']:.1f} % |", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"data": str(data), "rows": rows}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
