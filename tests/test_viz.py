@@ -132,6 +132,11 @@ def reference_miou(pred, label, k):
 # --------------------------------------------------------------------------- fixtures
 
 
+@pytest.fixture(autouse=True)
+def strict_rerun():
+    rr.set_strict_mode(True)
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     rr.set_strict_mode(True)
@@ -240,7 +245,7 @@ def test_predictions_match_the_models_and_miou_matches_the_labels(predicted, wor
             np.testing.assert_array_equal(err == 2, label == 255)
 
 
-def test_cameras_points_and_trajectories_are_in_the_world_frame(predicted):
+def test_cameras_points_and_trajectories_are_in_the_world_frame(predicted, world):
     _, rows = predicted
     for f in range(len(SEQS) * FRAMES):
         i = f % FRAMES
@@ -256,8 +261,15 @@ def test_cameras_points_and_trajectories_are_in_the_world_frame(predicted):
         # the ground robot faces a wall 2 m ahead (+x); the drone, 5 m up, sees the floor (z = 0)
         np.testing.assert_allclose(ground_pts[:, 0], 0.5 * i + G_DEPTH, atol=1e-4)
         np.testing.assert_allclose(drone_pts[:, 2], 0.0, atol=1e-4)
-        # every valid depth pixel is a point, the 8x8 hole is not (stride 1)
+        # every valid depth pixel is a point, the 8x8 hole is not (stride 1), in the image's colours
         assert len(ground_pts) == 64 * 64 - 64
+        seq, k = divmod(f, FRAMES)
+        rgb = cv2.cvtColor(cv2.imread(str(world / "ds" / SEQS[seq] / "ground" / "rgb" / f"{k:06d}.png")),
+                           cv2.COLOR_BGR2RGB)
+        keep = np.ones((64, 64), bool)
+        keep[:8, :8] = False
+        want = [rgba(c) for c in rgb[keep].tolist()]
+        assert rows["/world/ground/points/rgb"][f]["Points3D:colors"] == want
         assert len(drone_pts) == 64 * 64
         # the drone's footprint: at 64x64, fx = 32, fy = 38.4, centre 31.5, seen from 5 m up
         np.testing.assert_allclose(drone_pts[:, 0].min(), 0.5 * i - 31.5 * D_DEPTH / 32, atol=1e-4)
@@ -288,7 +300,7 @@ def test_blueprint_lays_out_every_view(predicted):
 # --------------------------------------------------------------------------- view
 
 
-def test_view_shows_native_images_and_no_predictions(viewed):
+def test_view_shows_native_images_and_no_predictions(viewed, world):
     _, rows = viewed
     assert not any(p.startswith(("/metrics", "/ground/pred", "/ground/error")) for p in rows)
     img, fmt = image_of(rows["/aerial/rgb"][0], "Image")
@@ -302,7 +314,10 @@ def test_view_shows_native_images_and_no_predictions(viewed):
     assert [c["class_description"]["info"]["label"] for c in ctx][:3] == [c["name"] for c in CLASSES]
     # points coloured by class use the drone's own labels
     ids = np.asarray(rows["/world/aerial/points/class"][0]["Points3D:class_ids"])
-    assert set(ids.tolist()) <= {0, 1, 2, 255} and len(ids) == (D_SIZE[0] // 2) * (D_SIZE[1] // 2)
+    # automatic stride: a 48x40 image is well under 10k points, so every pixel is one
+    assert set(ids.tolist()) <= {0, 1, 2, 255} and len(ids) == D_SIZE[0] * D_SIZE[1]
+    label = cv2.imread(str(world / "ds" / "seq_000" / "drone" / "label" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(ids, label.ravel())
 
 
 def test_view_matches_the_files_on_disk(viewed, world):
@@ -468,8 +483,7 @@ def test_predict_miou_over_the_frames_equals_caml_seg_eval(world):
 
     model, info = load_checkpoint(world / "fcn.pt")
     reader = DatasetReader(world / "ds")
-    rec = rr.RecordingStream("caml-seg", default_enabled=False)
-    stats = stream(rec, reader, reader.sequences, size=64, models=[NamedModel("fcn", model, info)], point_stride=0)
+    stats = stream(None, reader, reader.sequences, size=64, models=[NamedModel("fcn", model, info)], point_stride=0)
     result = evaluate(world / "fcn.pt", world / "ds", workers=0, device="cpu", progress=False)[0]
     assert stats.labeled == len(SEQS) * FRAMES - 1
     assert stats.miou["fcn"] == pytest.approx(result["miou"], abs=1e-6)

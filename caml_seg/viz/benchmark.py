@@ -67,7 +67,7 @@ def forward_only(reader, size: int, models, frames: int) -> list[float]:
 
 
 def run(size: int = 224, frames: int = 20, rounds: int = 2, warmup: int = 3, variants=("fcn", "caml"),
-        point_stride: int = 2, threads: int | None = None) -> dict:
+        point_stride: int | None = None, threads: int | None = None) -> dict:
     """Medians over ``rounds`` alternating runs of ``frames`` frames with and without logging, so
     that other load on the machine hits both alike, and the process's CPU time (all threads,
     Rerun's encoder and writer included), which other load hardly changes."""
@@ -121,7 +121,7 @@ def run(size: int = 224, frames: int = 20, rounds: int = 2, warmup: int = 3, var
             "size": size,
             "frames": n,
             "variants": list(variants),
-            "point_stride": point_stride,
+            "point_stride": "auto" if point_stride is None else point_stride,
             "threads": torch.get_num_threads(),
             "cpus": os.cpu_count(),
             "forward_ms_frame": 1000 * forward,
@@ -139,13 +139,15 @@ def run(size: int = 224, frames: int = 20, rounds: int = 2, warmup: int = 3, var
 
 
 def main(argv: list[str] | None = None) -> int:
+    from caml_seg.viz.cli import point_stride
+
     p = argparse.ArgumentParser(prog="python -m caml_seg.viz.benchmark", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--size", type=int, default=224)
     p.add_argument("--frames", type=int, default=20, help="frames per round (default 20)")
     p.add_argument("--rounds", type=int, default=2, help="alternating rounds with and without logging (default 2)")
     p.add_argument("--variants", default="fcn,caml", help="comma-separated student variants (default fcn,caml)")
-    p.add_argument("--point-stride", type=int, default=2)
+    p.add_argument("--point-stride", type=point_stride, default=None, help="as for predict (default auto)")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's own choice)")
     p.add_argument("--json", metavar="FILE", help="also write the result as JSON")
     args = p.parse_args(argv)

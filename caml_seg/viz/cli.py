@@ -15,12 +15,25 @@ RERUN_HELP = ("where the recording goes: save:PATH (an .rrd file), serve (web vi
               "spawn (native viewer; needs a display)")
 
 
+def point_stride(text: str) -> int | None:
+    if text == "auto":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or 'auto', got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
 def add_frame_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequences", nargs="+", metavar="SEQ", help="sequences to show (default: all)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="show every K-th frame (default 1)")
     p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames in all")
-    p.add_argument("--point-stride", type=int, default=2, metavar="P",
-                   help="back-project every P-th depth pixel per axis into the 3D scene; 0 = no points (default 2)")
+    p.add_argument("--point-stride", type=point_stride, default=None, metavar="P",
+                   help="back-project every P-th depth pixel per axis into the 3D scene; 0 = no points; "
+                        "default auto: the smallest step that keeps each cloud under 10k points")
     p.add_argument("--strips", metavar="DIR", help="also write each frame's overlays as a PNG strip with a legend")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -45,8 +58,6 @@ def check_counts(args) -> None:
         raise UsageError(f"--max-frames must be at least 1, got {args.max_frames}")
     if args.strips and Path(args.strips).exists() and not Path(args.strips).is_dir():
         raise UsageError(f"--strips {args.strips}: exists and is not a folder")
-    if args.point_stride < 0:
-        raise UsageError(f"--point-stride must be 0 or more, got {args.point_stride}")
     if getattr(args, "size", None) is not None and args.size < 8:
         raise UsageError(f"--size must be at least 8 pixels, got {args.size}")
 
@@ -103,9 +114,9 @@ def run_stream(args, *, dataset: str, models=(), size: int | None = None, device
     def say(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    sink = None
-    rec = rr.RecordingStream(APP_ID, default_enabled=target is not None)  # --strips alone: log nowhere
+    sink = rec = None  # --strips alone: no recording at all
     if target is not None:
+        rec = rr.RecordingStream(APP_ID)
         agents = {a.role: a.name for a in reader.info.agents}
         blueprint = default_blueprint(agents, [m.name for m in models])
         sink = Sink(target, rec, blueprint, bind=args.bind, grpc_port=args.port, web_port=args.web_port,
@@ -121,8 +132,9 @@ def run_stream(args, *, dataset: str, models=(), size: int | None = None, device
             sink.close(wait=False)
         raise
     per = 1000.0 / max(stats.frames, 1)
-    say(f"{stats.frames} frame(s) from {stats.sequences} sequence(s): load {stats.load_s * per:.1f} ms/frame, "
-        f"forward {stats.forward_s * per:.1f} ms/frame, logging {stats.log_s * per:.1f} ms/frame"
+    say(f"{stats.frames} frame(s) from {stats.sequences} sequence(s): load {stats.load_s * per:.1f} ms/frame"
+        + (f", forward {stats.forward_s * per:.1f} ms/frame" if models else "")
+        + (f", logging {stats.log_s * per:.1f} ms/frame" if rec is not None else "")
         + (f", strips {stats.strips_s * per:.1f} ms/frame" if args.strips else ""))
     for name, miou in stats.miou.items():
         shown = "n/a (no labelled frames)" if miou != miou else f"{100 * miou:.2f}%"

@@ -108,7 +108,7 @@ def log_camera(rec: rr.RecordingStream, role: str, K: np.ndarray, T_world_cam: n
 
 
 def log_points(rec: rr.RecordingStream, role: str, depth_m: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
-               rgb: np.ndarray | None, classes: np.ndarray | None, stride: int = 2,
+               rgb: np.ndarray | None, classes: np.ndarray | None, stride: int = 1,
                radius_px: float = 1.5) -> list[str]:
     """The depth as a world-frame point cloud, once coloured by the image, once by class.
 
@@ -118,8 +118,9 @@ def log_points(rec: rr.RecordingStream, role: str, depth_m: np.ndarray, K: np.nd
     points, (v, u) = backproject(depth_m, K, T_world_cam, stride)
     logged = []
     if rgb is not None:
-        logged.append(_log(rec, path("world", role, "points", "rgb"),
-                           rr.Points3D(points, colors=rgb[v, u], radii=radius)))
+        c = rgb[v, u].astype(np.uint32)
+        packed = (c[:, 0] << 24) | (c[:, 1] << 16) | (c[:, 2] << 8) | np.uint32(255)  # RGBA, as rerun stores it
+        logged.append(_log(rec, path("world", role, "points", "rgb"), rr.Points3D(points, colors=packed, radii=radius)))
     if classes is not None:
         logged.append(_log(rec, path("world", role, "points", "class"),
                            rr.Points3D(points, class_ids=classes[v, u], radii=radius)))

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from functools import lru_cache
+
 import numpy as np
 
 from caml_seg.data.format import IGNORE_INDEX
@@ -10,25 +13,33 @@ from caml_seg.data.format import IGNORE_INDEX
 CORRECT, WRONG, UNLABELED = 0, 1, 2
 
 
+@lru_cache(maxsize=16)
+def _rays(shape: tuple[int, int], stride: int, K: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """K⁻¹ (u, v, 1) for the pixels of a ``stride`` grid: (h, w, 3) float32, and the grid's rows
+    and columns. Cached: a sequence's intrinsics rarely change from frame to frame."""
+    v, u = np.mgrid[0:shape[0]:stride, 0:shape[1]:stride]
+    pix = np.stack([u, v, np.ones_like(u)], axis=-1).astype(np.float64)
+    rays = pix @ np.linalg.inv(np.asarray(K, dtype=np.float64).reshape(3, 3)).T
+    return rays.astype(np.float32), v, u
+
+
 def backproject(depth_m: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, stride: int = 1):
     """World points of the valid depth pixels on a ``stride`` grid, and their (rows, cols).
 
     Depth is planar z (along the optical axis), OpenCV camera axes (x right, y down, z forward):
-    a pixel (u, v) at depth z is the camera point ((u - cx) z / fx, (v - cy) z / fy, z).
+    a pixel (u, v) at depth z is the camera point z · K⁻¹ (u, v, 1).
     """
+    rays, v, u = _rays(depth_m.shape[:2], int(stride), tuple(np.asarray(K, dtype=np.float64).ravel().tolist()))
     d = depth_m[::stride, ::stride]
-    rows, cols = np.nonzero(d > 0)
-    z = d[rows, cols].astype(np.float64)
-    v = rows * stride
-    u = cols * stride
-    K = np.asarray(K, dtype=np.float64)
-    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-    y = (v - cy) * z / fy
-    x = ((u - cx) * z - skew * y) / fx
-    cam = np.stack([x, y, z], axis=1)
-    T = np.asarray(T_world_cam, dtype=np.float64)
-    world = cam @ T[:3, :3].T + T[:3, 3]
-    return world.astype(np.float32), (v, u)
+    valid = d > 0
+    cam = rays[valid] * d[valid, None].astype(np.float32)
+    T = np.asarray(T_world_cam, dtype=np.float32)
+    return cam @ T[:3, :3].T + T[:3, 3], (v[valid], u[valid])
+
+
+def auto_stride(shape: tuple[int, int], max_points: int = 10_000) -> int:
+    """The smallest grid step that keeps a cloud from an image of ``shape`` under ``max_points``."""
+    return max(1, math.ceil(math.sqrt(shape[0] * shape[1] / max_points)))
 
 
 def error_map(pred: np.ndarray, label: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from caml_seg.data.format import DatasetReader
 from caml_seg.viz import entities as ent
 from caml_seg.viz import strips as st
 from caml_seg.viz.frames import Frame, camera_centers, iter_frames, model_batch
-from caml_seg.viz.geometry import confusion_counts, error_map
+from caml_seg.viz.geometry import auto_stride, confusion_counts, error_map
 
 #: The robot whose view the models segment (caml_seg.models.segmenter.EGO).
 EGO = "ground"
@@ -61,8 +61,9 @@ def log_sequence(rec, reader: DatasetReader, sequence: str, frames: int) -> None
         ent.log_trajectory(rec, role, centers)
 
 
-def log_robot(rec, frame: Frame, role: str, classes: np.ndarray | None, point_stride: int) -> list[str]:
-    """A robot's images, camera and point clouds at this frame; returns the entities logged."""
+def log_robot(rec, frame: Frame, role: str, classes: np.ndarray | None, point_stride: int | None) -> list[str]:
+    """A robot's images, camera and point clouds at this frame; returns the entities logged.
+    ``point_stride`` None picks one that keeps each cloud under 10k points; 0 logs no cloud."""
     a = frame.agents[role]
     logged = []
     if a.rgb is not None:
@@ -72,9 +73,30 @@ def log_robot(rec, frame: Frame, role: str, classes: np.ndarray | None, point_st
     if a.label is not None:
         logged.append(ent.log_label(rec, role, a.label))
     logged.append(ent.log_camera(rec, role, a.K, a.T_world_cam, a.resolution))
-    if a.depth_mm is not None and point_stride > 0:
-        logged += ent.log_points(rec, role, a.depth, a.K, a.T_world_cam, a.rgb, classes, stride=point_stride)
+    if a.depth_mm is not None and point_stride != 0:
+        stride = point_stride or auto_stride(a.depth_mm.shape)
+        logged += ent.log_points(rec, role, a.depth, a.K, a.T_world_cam, a.rgb, classes, stride=stride)
     return logged
+
+
+def log_frame(rec, frame: Frame, preds: dict, errors: dict, mious: dict, running: dict,
+              point_stride: int | None) -> list[str]:
+    """Everything of one frame: predictions, errors, mIoU points, both robots; returns the
+    entities logged (the caller clears those of the previous frame that are not among them)."""
+    shown = []
+    for name, pred in preds.items():
+        shown.append(ent.log_prediction(rec, EGO, name, pred))
+        if name in errors:
+            shown.append(ent.log_error(rec, EGO, name, errors[name]))
+        if not np.isnan(mious.get(name, np.nan)):
+            ent.log_miou(rec, name, mious[name])
+            ent.log_miou(rec, name, running[name], running=True)
+    for role, agent in frame.agents.items():
+        classes = agent.label
+        if classes is None and role == EGO and preds:
+            classes = next(iter(preds.values()))
+        shown += log_robot(rec, frame, role, classes, point_stride)
+    return shown
 
 
 def predict(models: Sequence[NamedModel], frame: Frame, size: int, device) -> dict[str, np.ndarray]:
@@ -133,10 +155,11 @@ def strip_tiles(frame: Frame, lut: np.ndarray, preds: dict, errors: dict, mious:
 
 def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | None = None, every: int = 1,
            max_frames: int | None = None, models: Sequence[NamedModel] = (), device="cpu",
-           strips_dir: str | Path | None = None, point_stride: int = 2,
+           strips_dir: str | Path | None = None, point_stride: int | None = None,
            progress: Callable[[int], None] | None = None) -> StreamStats:
     """Log ``sequences`` of ``reader`` into ``rec``; with ``models``, their predictions too
-    (then ``size`` is required: the side the models run at)."""
+    (then ``size`` is required: the side the models run at). ``rec=None`` logs nothing (for
+    ``--strips`` alone)."""
     import torch
 
     from caml_seg.metrics import ConfusionMatrix
@@ -151,7 +174,8 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
         Path(strips_dir).mkdir(parents=True, exist_ok=True)
 
     t = time.perf_counter()
-    log_static(rec, reader, models)
+    if rec is not None:
+        log_static(rec, reader, models)
     stats.log_s += time.perf_counter() - t
 
     current, seq_start, offset, last = None, 0.0, 0.0, 0.0
@@ -165,50 +189,41 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
         t1 = time.perf_counter()
         stats.load_s += t1 - t0
 
-        if frame.sequence != current:
+        new_sequence = frame.sequence != current
+        if new_sequence:
             if current is not None:
                 offset = last + SEQUENCE_GAP_S
             current, seq_start = frame.sequence, frame.time
             stats.sequences += 1
-            ent.set_frame_time(rec, stats.frames, offset)
-            log_sequence(rec, reader, frame.sequence, len(reader.frames(frame.sequence)))
         last = offset + frame.time - seq_start
-        ent.set_frame_time(rec, stats.frames, last)
-        t2 = time.perf_counter()
 
         ego = frame.agents.get(EGO)
         preds = predict(models, frame, size, device) if models and ego is not None and ego.rgb is not None else {}
-        t3 = time.perf_counter()
-        stats.forward_s += t3 - t2
+        t2 = time.perf_counter()
+        stats.forward_s += t2 - t1
 
         label = ego.label if ego is not None else None
-        errors, mious = {}, {}
-        shown = []
-        for name, pred in preds.items():
-            shown.append(ent.log_prediction(rec, EGO, name, pred))
-            if label is None:
-                continue
-            errors[name] = error_map(pred, label)
-            shown.append(ent.log_error(rec, EGO, name, errors[name]))
-            cm = ConfusionMatrix(num_classes)
-            cm.matrix += torch.from_numpy(confusion_counts(pred, label, num_classes))
-            totals[name].merge(cm)
-            mious[name] = cm.compute()["miou"]
-            if not np.isnan(mious[name]):
-                ent.log_miou(rec, name, mious[name])
-                ent.log_miou(rec, name, totals[name].compute()["miou"], running=True)
-        stats.labeled += label is not None
-        for role in frame.agents:
-            classes = frame.agents[role].label
-            if classes is None and role == EGO and preds:
-                classes = next(iter(preds.values()))
-            shown += log_robot(rec, frame, role, classes, point_stride)
-        for entity in sorted(set(last_shown) - set(shown)):
-            ent.clear(rec, entity)
-        last_shown = shown
-        t4 = time.perf_counter()
-        stats.log_s += (t4 - t3) + (t2 - t1)
-        stats.per_frame.append((t1 - t0, t3 - t2, (t4 - t3) + (t2 - t1)))
+        errors, mious, running = {}, {}, {}
+        if label is not None:
+            stats.labeled += 1
+            for name, pred in preds.items():
+                errors[name] = error_map(pred, label)
+                cm = ConfusionMatrix(num_classes)
+                cm.matrix += torch.from_numpy(confusion_counts(pred, label, num_classes))
+                totals[name].merge(cm)
+                mious[name] = cm.compute()["miou"]
+                running[name] = totals[name].compute()["miou"]
+        if rec is not None:
+            ent.set_frame_time(rec, stats.frames, last)
+            if new_sequence:
+                log_sequence(rec, reader, frame.sequence, len(reader.frames(frame.sequence)))
+            shown = log_frame(rec, frame, preds, errors, mious, running, point_stride)
+            for entity in sorted(set(last_shown) - set(shown)):
+                ent.clear(rec, entity)
+            last_shown = shown
+        t3 = time.perf_counter()
+        stats.log_s += t3 - t2
+        stats.per_frame.append((t1 - t0, t2 - t1, t3 - t2))
 
         if strips_dir is not None:
             tiles = strip_tiles(frame, lut, preds, errors, mious)
@@ -219,7 +234,7 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
                 legend = [c for c in reader.info.classes if c["id"] in shown_ids] or reader.info.classes
                 img = st.render_strip(tiles, legend, caption=f"{frame.sequence}  frame {frame.index}")
                 st.write_png(Path(strips_dir) / f"{frame.sequence}_{frame.index:06d}.png", img)
-            stats.strips_s += time.perf_counter() - t4
+            stats.strips_s += time.perf_counter() - t3
         stats.frames += 1
         if progress is not None:
             progress(1)
