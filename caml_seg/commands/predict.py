@@ -27,6 +27,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--data", metavar="DIR", required=True, help="dataset folder")
     p.add_argument("--size", type=int, metavar="S", help="input side in pixels (default: the models' training size)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default auto)")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="torch CPU threads (default: torch's choice); on a 2-core machine 1 leaves a core "
+                        "to Rerun's writer (docs/viz.md)")
     add_frame_args(p)
     add_rerun_args(p, required=False)
     return p
@@ -63,6 +66,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.rerun and not args.strips:
         raise UsageError("nothing to do: give --rerun save:PATH|serve|spawn and/or --strips DIR")
     check_counts(args)
+    if args.threads is not None:
+        import torch
+
+        if args.threads < 1:
+            raise UsageError(f"--threads must be at least 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
     device = select_device(args.device)
     models = load_models(args.checkpoints, load_info(args.data), device)
     size = args.size

@@ -7,8 +7,10 @@ and streams it the way ``caml-seg predict --rerun save:PATH`` does. Reported per
 * forward: the models' forward passes (all of them, batch of one);
 * logging: everything ``predict`` adds for the viewer on the main thread (error maps, per-frame
   mIoU, back-projection, building and handing over every entity);
+* Rerun's own threads: the CPU time of its chunk batcher and file writer (Linux, from /proc);
 * end to end: the whole loop with logging against the same loop with only loading and forward,
-  which also catches the cost of Rerun's background encoder and file writer on the same cores.
+  in wall time and in the process's CPU time (both are at the mercy of other load on the machine;
+  the two lines above are not).
 """
 
 from __future__ import annotations
@@ -49,6 +51,25 @@ def write_dataset(root: Path, frames: int, size: int, seed: int = 0) -> None:
                             "rgb": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
                             "depth": depth.astype(np.uint16), "label": label}
         w.write_frame("seq_000", i, 0.1 * i, agents)
+
+
+def helper_thread_cpu_s() -> float | None:
+    """CPU seconds so far of this process's threads not named like the main thread: Rerun's
+    encoder and writer threads (torch's OpenMP workers keep the main thread's name). Linux only."""
+    task = Path("/proc/self/task")
+    if not task.is_dir():
+        return None
+    main = (task / str(os.getpid()) / "comm").read_text().strip()
+    ticks = 0
+    for t in task.iterdir():
+        try:
+            if (t / "comm").read_text().strip() == main:
+                continue
+            fields = (t / "stat").read_text().rsplit(")", 1)[1].split()
+            ticks += int(fields[11]) + int(fields[12])  # utime + stime
+        except (OSError, IndexError, ValueError):
+            continue  # a thread that ended meanwhile
+    return ticks / os.sysconf("SC_CLK_TCK")
 
 
 def forward_only(reader, size: int, models, frames: int) -> list[float]:
@@ -95,7 +116,7 @@ def run(size: int = 224, frames: int = 20, rounds: int = 2, warmup: int = 3, var
         forward_only(reader, size, models, warmup)  # warm up oneDNN, allocators, caches
         stream(rec, reader, reader.sequences, size=size, max_frames=warmup, models=models, point_stride=point_stride)
         base, loop, fwd, log = [], [], [], []
-        cpu_base = cpu_loop = 0.0
+        cpu_base = cpu_loop = helpers = 0.0
         logged_frames = warmup
         for _ in range(rounds):
             c = time.process_time()
@@ -103,11 +124,12 @@ def run(size: int = 224, frames: int = 20, rounds: int = 2, warmup: int = 3, var
             cpu_base += time.process_time() - c
             rec.flush()
             marks = [time.perf_counter()]
-            c = time.process_time()
+            c, h = time.process_time(), helper_thread_cpu_s()
             stats = stream(rec, reader, reader.sequences, size=size, max_frames=frames, models=models,
                            point_stride=point_stride, progress=lambda _, m=marks: m.append(time.perf_counter()))
             rec.flush()  # the writer's backlog is this run's cost: it lands on its last frame
             cpu_loop += time.process_time() - c
+            helpers = None if h is None else helpers + helper_thread_cpu_s() - h
             marks[-1] = time.perf_counter()
             loop += [b - a for a, b in zip(marks[:-1], marks[1:], strict=True)]
             logged_frames += stats.frames
@@ -127,6 +149,8 @@ def run(size: int = 224, frames: int = 20, rounds: int = 2, warmup: int = 3, var
             "forward_ms_frame": 1000 * forward,
             "logging_ms_frame": 1000 * logging,
             "logging_pct_of_forward": 100 * logging / forward,
+            "rerun_threads_cpu_ms_frame": None if helpers is None else 1000 * helpers / n,
+            "logging_total_pct_of_forward": None if helpers is None else 100 * (logging + helpers / n) / forward,
             "loop_ms_frame_without_logging": 1000 * without,
             "loop_ms_frame_with_logging": 1000 * with_,
             "end_to_end_overhead_pct": 100 * (with_ - without) / without,
@@ -158,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  model forward        {r['forward_ms_frame']:8.1f} ms/frame")
     print(f"  rerun logging        {r['logging_ms_frame']:8.1f} ms/frame  "
           f"({r['logging_pct_of_forward']:.1f}% of forward)")
+    if r["rerun_threads_cpu_ms_frame"] is not None:
+        print(f"  rerun's own threads  {r['rerun_threads_cpu_ms_frame']:8.1f} ms CPU/frame  "
+              f"(logging in all: {r['logging_total_pct_of_forward']:.1f}% of forward)")
     print(f"  loop without logging {r['loop_ms_frame_without_logging']:8.1f} ms/frame")
     print(f"  loop with logging    {r['loop_ms_frame_with_logging']:8.1f} ms/frame  "
           f"(+{r['end_to_end_overhead_pct']:.1f}% end to end)")
