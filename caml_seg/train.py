@@ -254,6 +254,32 @@ def to_device(batch: dict, device, channels_last: bool = False) -> dict:
     }
 
 
+def augment(batch: dict, generator) -> dict:
+    """Training-time augmentation on a batch (any device): per sample, a horizontal flip of every
+    image and the label together (a mirrored world, consistent for both robots), and per robot a
+    brightness/contrast jitter of RGB (in ImageNet-normalised units). Depth is only flipped."""
+    import torch
+
+    label = batch["label"]
+    b = label.shape[0]
+    flip = (torch.rand(b, generator=generator) < 0.5).to(label.device)
+
+    def mirror(x):
+        return torch.where(flip.view(-1, *([1] * (x.dim() - 1))), x.flip(-1), x)
+
+    inputs = {}
+    for role, mods in batch["inputs"].items():
+        inputs[role] = {}
+        for m, x in mods.items():
+            x = mirror(x)
+            if m == "rgb":
+                gain = (0.8 + 0.4 * torch.rand(b, 1, 1, 1, generator=generator)).to(x.device, x.dtype)
+                shift = (0.4 * torch.rand(b, 1, 1, 1, generator=generator) - 0.2).to(x.device, x.dtype)
+                x = x * gain + shift
+            inputs[role][m] = x
+    return {**batch, "inputs": inputs, "label": mirror(label)}
+
+
 def drop_agents(present: dict, p: float, generator) -> dict:
     """Mark the aerial robot absent in a random fraction ``p`` of the samples (training only)."""
     import torch
@@ -315,6 +341,17 @@ def _write_yaml_atomic(path: Path, obj: dict) -> None:
     tmp.replace(path)
 
 
+def make_adam(params, cfg: dict):
+    """Adam, fused where this torch supports it (on CPU 4× faster than the per-tensor loop)."""
+    import torch
+
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"], fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+
+
 class Stage:
     """One stage (teacher or student): model, optimiser, schedule, data, checkpoints."""
 
@@ -334,9 +371,7 @@ class Stage:
         self.channels_last = device.type == "cuda" and cfg["channels_last"]
         if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
-        fused = device.type in ("cpu", "cuda")
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"],
-                                          fused=fused)
+        self.optimizer = make_adam(self.model.parameters(), cfg)
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=max(1, self.epochs),
                                                                     eta_min=cfg["min_lr"])
         self.amp = device.type == "cuda" and cfg["amp"]
@@ -344,6 +379,7 @@ class Stage:
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp and self.amp_dtype == torch.float16)
         self.sample_gen = torch.Generator()
         self.dropout_gen = torch.Generator()
+        self.augment_gen = torch.Generator()
         self.train_loader = make_loader(train_ds, cfg, shuffle=True, device=device, generator=self.sample_gen)
         self.val_loader = make_loader(val_ds, cfg, shuffle=False, device=device)
         self.start_epoch = 0
@@ -409,6 +445,8 @@ class Stage:
     def step(self, batch: dict) -> tuple[float, int]:
         """One optimisation step on a collated batch; returns (loss, frames)."""
         batch = to_device(batch, self.device, self.channels_last)
+        if self.cfg["augment"]:
+            batch = augment(batch, self.augment_gen)
         loss = self.loss(batch)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
@@ -422,6 +460,7 @@ class Stage:
         self.model.train()
         self.sample_gen.manual_seed(self.cfg["seed"] * 1000 + epoch)
         self.dropout_gen.manual_seed(self.cfg["seed"] * 1000 + epoch + 7)
+        self.augment_gen.manual_seed(self.cfg["seed"] * 1000 + epoch + 13)
         total, frames, t0 = 0.0, 0, time.perf_counter()
         bar = tqdm(self.train_loader, desc=f"{self.name} {epoch + 1}/{self.epochs}", unit="batch",
                    disable=not self.cfg["progress"], leave=False, dynamic_ncols=True, file=sys.stderr)

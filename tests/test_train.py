@@ -165,3 +165,25 @@ def test_config_file_resume_and_teacher_reuse(runs, tiny_dataset, tmp_path):
     assert {x["stage"] for x in lines} == {"student"} and (s_out / "teacher.pt").is_file()
     assert main(["train", "--variant", "caml", "--data", str(tiny_dataset), "--out", str(tmp_path / "x"),
                  "--teacher", str(teacher), "--config", str(cfg)]) == 2  # an aml teacher cannot teach caml
+
+
+def test_augmentation_flips_images_and_label_together():
+    from caml_seg.train import augment
+
+    b, s = 8, 16
+    label = torch.arange(s).repeat(b, s, 1)  # label = column index
+    depth = label[:, None].float() + 1.0  # depth = column + 1
+    rgb = torch.zeros(b, 3, s, s)
+    batch = {"inputs": {"ground": {"rgb": rgb, "depth": depth}, "aerial": {"rgb": rgb, "depth": depth.clone()}},
+             "present": {}, "label": label}
+    out = augment(batch, torch.Generator().manual_seed(0))
+    flipped = out["label"][:, 0, 0] == s - 1
+    assert 0 < int(flipped.sum()) < b  # some samples mirrored, some not
+    for i in range(b):
+        expect = label[i].flip(-1) if flipped[i] else label[i]
+        assert torch.equal(out["label"][i], expect)
+        for role in ("ground", "aerial"):
+            assert torch.equal(out["inputs"][role]["depth"][i, 0], expect.float() + 1.0)  # depth: only mirrored
+    gains = out["inputs"]["ground"]["rgb"].flatten(1)
+    assert torch.all(gains.std(dim=1) < 1e-6)  # a constant image stays constant: jitter is gain and shift
+    assert torch.all(gains.abs().amax(dim=1) <= 0.2 + 1e-6)

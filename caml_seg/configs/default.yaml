@@ -25,6 +25,7 @@ heads: 8                 # heads of the RGB↔depth cross-attention
 depth_max: 20.0          # metres mapped to 1 by the log depth normalisation (models/encoders.py)
 pretrained: null         # local torchvision ResNet-18 state dict for every encoder (also --pretrained)
 clean: false             # train on the simulator's noise-free images instead of the noisy ones
+augment: true            # random horizontal flip (all images + label) and RGB brightness/contrast jitter
 
 # distillation (student stage)
 teacher: null            # an existing teacher.pt: skip the teacher stage (also --teacher)
