@@ -222,7 +222,8 @@ def write_report(results: dict, path: Path, command: str) -> None:
             for row, *_ in ROWS:
                 vals = [r["iou"][c] for r in results["worlds"][w]["rows"][row]]
                 cells.append(_fmt(_mean_std(vals)).split(" ±")[0])
-            lines.append(f"| {cname} | " + " | ".join(cells) + " |")
+            if any(cell != "–" for cell in cells):  # classes of the other world never occur here
+                lines.append(f"| {cname} | " + " | ".join(cells) + " |")
         lines.append("")
     keep = ""
     if path.exists() and DISCUSSION_MARK in path.read_text():

@@ -32,6 +32,6 @@ def test_report_table_margins_and_kept_discussion(tmp_path):
     assert f"| CAML | {100 * (0.45 + k_caml / 100):.1f} ± 7.1 | 60.1 / 66.8 |" in text
     assert f"| CAML − AML (ground RGB-D → RGB) | {k_caml - k_aml:+.1f} | +4.2 / +6.5 |" in text
     assert f"| CAML − FCN (ground RGB) | {k_caml - k_fcn:+.1f} | +8.9 / +10.6 |" in text
-    assert "| sky | – |" in text  # a class never seen is NaN, shown as –, not 0
+    assert "| sky |" not in text  # a class that never occurs (NaN everywhere) gets no row
     assert "| floor | 30.0 |" in text
     assert text.rstrip().endswith("my analysis") and "old" not in text.split(DISCUSSION_MARK)[0]
