@@ -17,12 +17,9 @@ def test_top_level_help_lists_commands(capsys):
 
 
 @pytest.mark.parametrize("name", [c.replace("_", "-") for c in COMMANDS])
-def test_every_installed_command_has_help(name, capsys):
-    parser = build_parser()
-    offered = parser._subparsers._group_actions[0].choices
-    if name not in offered:
-        assert name not in [c.replace("_", "-") for c in COMMANDS if c.replace("_", "-") in offered]
-        return
+def test_every_command_is_installed_and_has_help(name, capsys):
+    offered = build_parser()._subparsers._group_actions[0].choices
+    assert name in offered
     with pytest.raises(SystemExit) as exc:
         main([name, "--help"])
     assert exc.value.code == 0
