@@ -13,6 +13,11 @@ import numpy as np
 import pytest
 import torch
 
+# torchvision pulls in triton, which links its own LLVM. If MuJoCo's Mesa renderer (llvmpipe, also
+# LLVM) is loaded first in a process, importing triton afterwards segfaults; loaded in this order
+# both work. test_sim_worlds renders in the pytest process, so import torchvision before any test.
+import torchvision  # noqa: F401
+
 from caml_seg.data import DatasetWriter, depth_to_mm
 
 CLASSES = [
