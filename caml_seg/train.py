@@ -484,6 +484,7 @@ class Stage:
             t0 = time.perf_counter()
             val = evaluate_model(self.model, self.val_loader, len(self.classes), self.device,
                                  channels_last=self.channels_last, amp=self.amp, progress=False)
+            val_s = time.perf_counter() - t0
             miou = val["miou"]
             improved = not math.isnan(miou) and miou > self.best
             if improved:
@@ -494,7 +495,7 @@ class Stage:
             save_checkpoint(self.checkpoint(epoch + 1, miou, full=True), self.last_path)
             line = {"stage": self.name, "epoch": epoch + 1, "lr": lr, **stats,
                     "val_miou": _num(miou), "val_aacc": _num(val["aacc"]), "val_macc": _num(val["macc"]),
-                    "val_s": time.perf_counter() - t0, "best": improved}
+                    "val_s": val_s, "checkpoint_s": time.perf_counter() - t0 - val_s, "best": improved}
             _append_jsonl(metrics_path, line)
             if self.cfg["progress"]:
                 print(f"{self.name} epoch {epoch + 1}/{self.epochs}: loss {stats['train_loss']:.4f}  "
