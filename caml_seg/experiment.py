@@ -90,24 +90,26 @@ def run_experiment(out: Path, worlds: list[str], seeds: list[int], frames: int, 
         "frames": frames, "sequences": sequences, "gen_size": gen_size, "preset": preset,
         "overrides": overrides, "data_seed": data_seed}}
     batch = 16
+    data = {w: dataset_for(w, frames, sequences, gen_size, data_seed, progress) for w in worlds}
     for world in worlds:
-        data = dataset_for(world, frames, sequences, gen_size, data_seed, progress)
-        classes = json.loads((data / "dataset.json").read_text())["classes"]
-        per_row: dict[str, list[dict]] = {r[0]: [] for r in ROWS}
-        curves: dict[str, list[list]] = {}
-        for seed in seeds:
+        classes = json.loads((data[world] / "dataset.json").read_text())["classes"]
+        results["worlds"][world] = {"data": str(data[world]), "classes": [c["name"] for c in classes],
+                                    "rows": {r[0]: [] for r in ROWS}, "curves": {}}
+    # seeds outermost: after each seed every world has a complete set of runs, so an experiment
+    # stopped early still reports (rerun with the seeds that finished)
+    for seed in seeds:
+        for world in worlds:
+            entry = results["worlds"][world]
             runs = {}
             for name in ("fcn", "aml", "caml", "prefusion", "rgb2"):
                 if progress:
                     print(f"\n=== {world} seed {seed}: {name} ===", flush=True)
                 teacher = runs["caml"] / "teacher.pt" if name == "rgb2" else None
-                runs[name] = train_run(name, data, out / world / f"seed{seed}" / name, seed, overrides, preset,
-                                       teacher)
-                curves.setdefault(name, []).append(_curve(runs[name] / "metrics.jsonl"))
+                runs[name] = train_run(name, data[world], out / world / f"seed{seed}" / name, seed, overrides,
+                                       preset, teacher)
+                entry["curves"].setdefault(name, []).append(_curve(runs[name] / "metrics.jsonl"))
             for row, name, ckpt, agents in ROWS:
-                per_row[row].append(evaluate_row(runs[name], ckpt, data, agents, batch))
-        results["worlds"][world] = {"data": str(data), "classes": [c["name"] for c in classes],
-                                    "rows": per_row, "curves": curves}
+                entry["rows"][row].append(evaluate_row(runs[name], ckpt, data[world], agents, batch))
     results["elapsed_s"] = time.time() - started
     from caml_seg.metrics import json_safe
 
