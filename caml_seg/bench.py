@@ -167,8 +167,9 @@ def bench_variant(variant: str, size: int, device: torch.device, repeats: int, t
 def run_bench(variants: Sequence[str] = tuple(VARIANTS), size: int = 224, device: str = "auto",
               repeats: int = 9, train_batch: int | None = None, train_steps: int = 3,
               progress: Callable[[str], None] | None = None) -> dict:
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if device == "auto" else device))
+    from caml_seg.train import select_device
+
+    dev = select_device(device)
     if dev.type == "cuda":
         torch.backends.cudnn.benchmark = True
     batch = train_batch or (32 if dev.type == "cuda" else 8)

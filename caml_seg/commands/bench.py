@@ -46,11 +46,6 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--size must be at least 32 and --repeats at least 1")
     if args.device not in ("auto", "cpu") and not args.device.startswith("cuda"):
         raise UsageError(f"--device must be cpu, cuda or auto, got {args.device!r}")
-    import torch
-
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError("--device cuda was asked for but torch sees no CUDA device")
-
     result = run_bench(variants, size=args.size, device=args.device, repeats=args.repeats,
                        train_batch=args.train_batch,
                        progress=lambda v: print(f"benchmarking {v} ...", file=sys.stderr, flush=True))

@@ -61,7 +61,8 @@ def load_models(paths: list[str], dataset, device):
 def run(args: argparse.Namespace) -> int:
     from caml_seg.data.format import load_info
     from caml_seg.errors import UsageError
-    from caml_seg.viz.cli import check_counts, run_stream, select_device
+    from caml_seg.train import select_device
+    from caml_seg.viz.cli import check_counts, run_stream
 
     if not args.rerun and not args.strips:
         raise UsageError("nothing to do: give --rerun save:PATH|serve|spawn and/or --strips DIR")

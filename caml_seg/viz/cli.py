@@ -83,15 +83,6 @@ def model_names(paths: list[str]) -> list[str]:
     return names
 
 
-def select_device(name: str):
-    import torch
-
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise UsageError(f"--device {name!r}: CUDA is not available")
-    return dev
 
 
 def run_stream(args, *, dataset: str, models=(), size: int | None = None, device="cpu", title: str) -> int:
