@@ -1,6 +1,7 @@
 """``caml-seg bench``: what each deployed student costs — parameters, FLOPs, latency, bytes sent.
 
-All rows are measured in one run on one device, so ratios between variants are meaningful:
+All rows are measured in one run on one device, so ratios between variants are meaningful. The
+models are built as ``--preset paper`` builds them (the stride-32 ``fcn32s`` head, 224²):
 
 - ``latency_ms_frame`` / ``latency_ms_batch32``: median wall time of the student's forward pass
   on 1 and on 32 frames at ``size``² (all of its inputs on one machine), after warm-up.
