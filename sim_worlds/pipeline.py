@@ -8,6 +8,7 @@ on the seed and the settings, not on ``workers``, shards or where a resumed run 
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -185,8 +186,22 @@ def write_sequence(out: Path, s: Settings, index: int, report=None) -> int:
 _QUEUE = None
 
 
-def _init_worker(queue, threads: int):
+def _die_with_parent(parent: int) -> None:
+    """Make the kernel kill this worker when the generating process dies (even by SIGKILL), so that
+    an interrupted ``generate`` never leaves an orphan writing frames while a rerun resumes."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:  # the parent died before the line above took effect
+        os._exit(1)
+
+
+def _init_worker(queue, threads: int, parent: int):
     global _QUEUE
+    _die_with_parent(parent)
     _QUEUE = queue
     os.environ.setdefault("LP_NUM_THREADS", str(threads))  # share the cores between workers' rasterisers
 
@@ -243,7 +258,7 @@ def generate(out_dir, world: str = "indoor", frames: int = 100, size: int = 128,
         queue = ctx.Queue()
         procs = max(1, min(workers, len(todo)))
         threads = max(1, (os.cpu_count() or 1) // procs)
-        with ctx.Pool(procs, initializer=_init_worker, initargs=(queue, threads)) as pool:
+        with ctx.Pool(procs, initializer=_init_worker, initargs=(queue, threads, os.getpid())) as pool:
             res = pool.map_async(_worker, [(str(out), s, i) for i in todo], chunksize=1)
             while not res.ready() or not queue.empty():
                 try:
