@@ -32,13 +32,8 @@ INV_DEPTH = 0
 COLOR_FORMAT = "rgb8; jpeg compressed bgr8"
 DEPTH_FORMAT = "16UC1; compressedDepth"
 
-try:  # fpng writes the same PNG 5-10x faster than libpng at level 1 (files ~20 % larger)
-    import fpng as _fpng
-except ImportError:  # pragma: no cover - depends on the environment
-    _fpng = None
-
-#: PNG encoders available here, fastest first.
-PNG_ENCODERS = ("fpng", "cv2") if _fpng is not None else ("cv2",)
+#: PNG encoders, fastest first (fpng is a dependency of caml-seg; cv2 is kept for comparison).
+PNG_ENCODERS = ("fpng", "cv2")
 
 
 class CorruptImage(Exception):
@@ -71,15 +66,16 @@ def decode_color(data: bytes | memoryview | np.ndarray) -> np.ndarray:
 
 
 def encode_rgb_png(rgb: np.ndarray, encoder: str = PNG_ENCODERS[0]) -> bytes:
-    """PNG bytes of an RGB uint8 image by ``encoder``: 'fpng', or 'cv2' (libpng at level 1, like
-    caml_seg.data.format.encode_png). Both decode to the same pixels."""
+    """PNG bytes of an RGB uint8 image by ``encoder``: 'fpng' (what every caml-seg writer uses,
+    :func:`caml_seg.data.format.encode_png`), or 'cv2' (libpng, the format's settings). Both decode
+    to the same pixels."""
+    from caml_seg.data.format import PNG_PARAMS, encode_png
+
     if encoder == "fpng":
-        if _fpng is None:
-            raise ValueError("the fpng encoder is not installed (pip install fpng)")
-        return _fpng.from_ndarray(np.ascontiguousarray(rgb))
+        return encode_png(rgb)
     if encoder != "cv2":
         raise ValueError(f"unknown PNG encoder {encoder!r}; available: {list(PNG_ENCODERS)}")
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR), PNG_PARAMS)
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()
