@@ -12,6 +12,9 @@ same DataLoader over PNGs on disk), then times ``steps`` optimisation steps
 * ``memory``: the same number of steps on batches collated beforehand and held in memory,
 
 alternating the two ``rounds`` times so that a change in machine load hits both alike.
+As in ``caml-seg train``, a dataset that fits ``cache_gb`` is first decoded into memory (the
+fill time is reported, once per run) and then served without workers; ``--no-cache`` measures
+the pipeline that decodes PNGs every step instead.
 ``pipeline_cost`` = 1 − pipeline/memory frames/s: the share of training time spent waiting on
 data (target < 10 %). Uses the default dataset when ``--data`` is not given.
 """
@@ -43,13 +46,17 @@ def _timed_steps(stage, batches) -> tuple[float, int]:
 def bench_stage(variant: str, stage_name: str, data: Path, cfg: dict, steps: int, rounds: int) -> dict:
     import torch
 
-    from caml_seg.data.torch_dataset import SegmentationDataset
+    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset
     from caml_seg.models import build_model
-    from caml_seg.train import Stage, select_device, stage_needs
+    from caml_seg.train import Stage, cache_into_memory, select_device, stage_needs
 
     device = select_device(cfg["device"])
     roles, mods = stage_needs(variant, stage_name)
-    ds = SegmentationDataset(data, size=cfg["size"], roles=roles, modalities=mods)
+    cache = FrameCache(int(cfg["cache_gb"] * 2**30)) if cfg["cache_gb"] > 0 else None
+    ds = SegmentationDataset(data, size=cfg["size"], roles=roles, modalities=mods, cache=cache)
+    t0 = time.perf_counter()
+    cached = cache_into_memory(cache, (ds,), dict(cfg, progress=False))
+    fill_s = time.perf_counter() - t0 if cached else 0.0
     teacher = None
     if stage_name == "student" and variant != "fcn":
         teacher = build_model(variant, "teacher", ds.num_classes, decoder=cfg["decoder"]).to(device).eval()
@@ -60,7 +67,8 @@ def bench_stage(variant: str, stage_name: str, data: Path, cfg: dict, steps: int
         in_memory = [next(loader_iter) for _ in range(steps)]
         _timed_steps(stage, in_memory[:2])  # warm-up: allocator, kernels, oneDNN primitives
         # batches the workers prefetched while the memory block ran came for free: step past them
-        queued = cfg["workers"] * 4 if cfg["workers"] > 0 else 0
+        workers = stage.train_loader.num_workers
+        queued = workers * 4 if workers > 0 else 0
         pipe_s = mem_s = 0.0
         pipe_n = mem_n = 0
         for _ in range(rounds):
@@ -73,7 +81,7 @@ def bench_stage(variant: str, stage_name: str, data: Path, cfg: dict, steps: int
         del loader_iter
     pipe, mem = pipe_n / pipe_s, mem_n / mem_s
     return {"variant": variant, "stage": stage_name, "size": cfg["size"], "batch_size": cfg["batch_size"],
-            "workers": cfg["workers"], "steps": steps * rounds, "threads": torch.get_num_threads(),
+            "workers": workers, "cached": cached, "cache_fill_s": fill_s, "frames": len(ds), "steps": steps * rounds, "threads": torch.get_num_threads(),
             "pipeline_frames_per_s": pipe, "memory_frames_per_s": mem, "pipeline_cost": 1.0 - pipe / mem}
 
 
@@ -91,11 +99,15 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=6, help="steps per timed block")
     p.add_argument("--rounds", type=int, default=2, help="pipeline/memory alternations")
     p.add_argument("--device", default="auto")
+    p.add_argument("--no-cache", action="store_true",
+                   help="decode PNGs every step (cache_gb=0), the pipeline without the in-memory cache")
     p.add_argument("--json", help="write the rows to this file")
     args = p.parse_args(argv)
 
     cfg = preset_config("default")
     cfg.update(progress=False, device=args.device, pretrained=None, agent_dropout=0.0)
+    if args.no_cache:
+        cfg["cache_gb"] = 0.0
     for key in ("size", "batch_size", "workers"):
         if getattr(args, key) is not None:
             cfg[key] = getattr(args, key)
@@ -107,9 +119,9 @@ def main(argv=None) -> int:
         data = ensure_default_dataset()
     rows = []
     print(f"device {select_device(args.device)}, data {data}, {cfg['size']}², batch {cfg['batch_size']}, "
-          f"{cfg['workers']} worker(s)", flush=True)
-    print("| variant | stage | pipeline frames/s | memory frames/s | pipeline cost |")
-    print("|---|---|---:|---:|---:|", flush=True)
+          f"cache_gb {cfg['cache_gb']}, {cfg['workers']} worker(s) when not cached", flush=True)
+    print("| variant | stage | cached (fill s) | workers | pipeline frames/s | memory frames/s | pipeline cost |")
+    print("|---|---|---|---:|---:|---:|---:|", flush=True)
     for variant in args.variants.split(","):
         if variant not in VARIANTS:
             print(f"unknown variant {variant!r}", file=sys.stderr)
@@ -117,7 +129,8 @@ def main(argv=None) -> int:
         for stage in stages_of(variant):
             r = bench_stage(variant, stage, data, cfg, args.steps, args.rounds)
             rows.append(r)
-            print(f"| {variant} | {stage} | {r['pipeline_frames_per_s']:.1f} | {r['memory_frames_per_s']:.1f} | "
+            fill = f"yes ({r['cache_fill_s']:.1f})" if r["cached"] else "no"
+            print(f"| {variant} | {stage} | {fill} | {r['workers']} | {r['pipeline_frames_per_s']:.1f} | {r['memory_frames_per_s']:.1f} | "
                   f"{100 * r['pipeline_cost']:.1f} % |", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"data": str(data), "rows": rows}, indent=2) + "\n")

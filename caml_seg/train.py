@@ -146,6 +146,8 @@ def validate_config(cfg: dict) -> dict:
         raise UsageError(f"size must be at least 32 pixels (the encoder's stride), got {cfg['size']}")
     if cfg["workers"] < 0:
         raise UsageError(f"workers must be ≥ 0 (got {cfg['workers']})")
+    if cfg["cache_gb"] < 0:
+        raise UsageError(f"cache_gb must be ≥ 0 (got {cfg['cache_gb']})")
     if not cfg["lr"] > 0:
         raise UsageError(f"lr must be positive (got {cfg['lr']})")
     if not 0.0 <= cfg["alpha"] <= 1.0:
@@ -216,7 +218,9 @@ def make_loader(ds, cfg: dict, shuffle: bool, device, generator=None):
 
     from caml_seg.data.torch_dataset import collate
 
-    workers = cfg["workers"]
+    # a dataset already decoded into its FrameCache is served from memory by the training
+    # process itself: a worker would only add a copy through shared memory and take a core
+    workers = 0 if getattr(ds, "cached", False) else cfg["workers"]
     sampler = RandomSampler(ds, generator=generator) if shuffle else None
     return DataLoader(
         ds,
@@ -233,6 +237,25 @@ def make_loader(ds, cfg: dict, shuffle: bool, device, generator=None):
         multiprocessing_context="fork" if workers > 0 and sys.platform == "linux" else None,
         generator=torch.Generator().manual_seed(cfg["seed"]) if workers > 0 else None,
     )
+
+
+def cache_into_memory(cache, datasets, cfg: dict) -> bool:
+    """Decode ``datasets`` into ``cache`` when they fit its budget (then their loaders read
+    memory); False, and the datasets decode PNGs per epoch, when there is no cache or too little."""
+    if cache is None or not cache.fits(*datasets):
+        if cache is not None and cfg["progress"]:
+            need = sum(len(d) * d.frame_bytes() for d in datasets) / 2**30
+            print(f"dataset needs {need:.1f} GiB decoded, more than cache_gb={cfg['cache_gb']}: "
+                  f"decoding PNGs every epoch with {cfg['workers']} worker(s)", flush=True)
+        return False
+    before, seconds = len(cache), 0.0
+    for d in datasets:
+        seconds += d.fill_cache(threads=cfg["threads"] or None)
+        d.cached = True
+    if cfg["progress"] and len(cache) > before:
+        print(f"decoded {len(cache) - before} images into memory in {seconds:.1f} s "
+              f"({cache.nbytes / 2**20:.0f} MiB cached)", flush=True)
+    return True
 
 
 def _worker_init(_worker_id: int) -> None:
@@ -511,7 +534,7 @@ def train(cfg: dict, resume: bool = False) -> Path:
     """Train ``cfg['variant']`` (a resolved config, see :func:`resolve_config`); returns the run folder."""
     import torch
 
-    from caml_seg.data.torch_dataset import SegmentationDataset
+    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset
     from caml_seg.evaluate import evaluate_model, write_eval
     from caml_seg.metrics import format_table
     from caml_seg.models import load_checkpoint, stages_of
@@ -563,14 +586,16 @@ def train(cfg: dict, resume: bool = False) -> Path:
                 done[st] = int(torch.load(p, map_location="cpu", weights_only=True)["epoch"])
         _trim_metrics(metrics_path, lambda r: r.get("epoch", 0) <= done.get(r.get("stage"), 0))
 
+    cache = FrameCache(int(cfg["cache_gb"] * 2**30)) if cfg["cache_gb"] > 0 else None
     for st in stages:
         roles, mods = stage_needs(cfg["variant"], st)
-        common = dict(size=cfg["size"], roles=roles, modalities=mods, clean=cfg["clean"])
+        common = dict(size=cfg["size"], roles=roles, modalities=mods, clean=cfg["clean"], cache=cache)
         train_ds = SegmentationDataset(data, sequences=split["train"], **common)
         val_ds = SegmentationDataset(data, sequences=split["val"], **common)
         if len(train_ds) == 0 or len(val_ds) == 0:
             raise DataError(data, f"no labelled frames in the {'train' if len(train_ds) == 0 else 'validation'} "
                                   f"sequences {split['train'] if len(train_ds) == 0 else split['val']}")
+        cache_into_memory(cache, (train_ds, val_ds), cfg)
         if st == "student" and cfg["variant"] != "fcn" and teacher is None:
             teacher, _ = load_checkpoint(run_dir / "teacher.pt", device)
         stage = Stage(st, cfg, run_dir, train_ds, val_ds, info.classes, device,
@@ -591,7 +616,8 @@ def train(cfg: dict, resume: bool = False) -> Path:
     roles = tuple(dict.fromkeys(r for r, _ in minfo["inputs"]))
     mods = tuple(dict.fromkeys(m for _, m in minfo["inputs"]))
     val_ds = SegmentationDataset(data, sequences=split["val"], size=cfg["size"], roles=roles, modalities=mods,
-                                 clean=cfg["clean"])
+                                 clean=cfg["clean"], cache=cache)
+    cache_into_memory(cache, (val_ds,), cfg)
     result = evaluate_model(model, make_loader(val_ds, cfg, shuffle=False, device=device), minfo["num_classes"],
                             device, progress=cfg["progress"])
     write_eval(run_dir / "eval.json", result, minfo, agents=list(roles), modalities=list(mods),

@@ -41,6 +41,8 @@ val_sequences: null
 # machine
 device: auto             # auto | cpu | cuda | cuda:N
 workers: 1               # DataLoader worker processes (0 = load in the training process)
+cache_gb: 4.0            # decode the dataset once into RAM at the training size when it fits in this many GiB
+                         # (training then reads memory, no workers); 0 = decode PNGs every epoch
 threads: null            # torch CPU threads; null = torch's default
 amp: true                # mixed precision on CUDA (ignored on CPU)
 channels_last: true      # channels_last memory format on CUDA (ignored on CPU)

@@ -16,10 +16,15 @@ Normalisation: RGB is scaled to [0, 1] and standardised with the ImageNet mean a
 torchvision ResNet-18 expects). Depth stays in metres with 0 meaning invalid; models normalise it.
 Resizing to the square side ``size``: RGB with area (down) or bilinear (up) interpolation, depth
 and labels with nearest neighbour so that no depth or class is invented at edges.
+
+With a :class:`FrameCache` attached, decoded and resized images are kept in memory (uint8 RGB,
+uint16 depth, uint8 labels at the training size) and later epochs only normalise and collate.
 """
 
 from __future__ import annotations
 
+import os
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -83,7 +88,10 @@ class SegmentationDataset(Dataset):
         modalities: Sequence[str] = MODALITIES,
         labeled_only: bool = True,
         clean: bool = False,
+        cache: FrameCache | None = None,
     ):
+        self.cache = cache
+        self.cached = False  # True once fill_cache() has decoded every frame (loaders then need no workers)
         self.reader = DatasetReader(root)
         self.root = self.reader.root
         info = self.reader.info
@@ -128,32 +136,116 @@ class SegmentationDataset(Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def raw(self, i: int) -> dict:
+        """Frame ``i`` decoded and resized, before normalisation: ``{(role, modality): uint8 RGB
+        (S,S,3) | uint16 depth in mm (S,S) | None, "label": uint8 (S,S) | None}``. Served from
+        the :class:`FrameCache` when one is attached."""
+        seq, frame = self.items[i]
+        out = {}
+        for role in self.roles:
+            agent = self.agent_of_role[role]
+            for m in self.modalities:
+                out[role, m] = None if agent is None else self._image(seq, frame, agent, m)
+        out["label"] = self._image(seq, frame, self.ego, "label")
+        return out
+
+    def _image(self, seq: str, frame: dict, agent: str, kind: str) -> np.ndarray | None:
+        clean = self.clean and kind != "label"
+        key = (str(self.root), seq, int(frame["index"]), agent, kind, clean, self.size)
+        if self.cache is not None:
+            hit = self.cache.get(key)
+            if hit is not FrameCache.MISS:
+                return hit
+        img = self.reader.load(seq, frame, agent, kind, clean=clean)
+        if img is not None:
+            img = np.ascontiguousarray(resize(img, self.size, "rgb" if kind == "rgb" else "label"))
+        if self.cache is not None:
+            self.cache.put(key, img)
+        return img
+
     def __getitem__(self, i: int) -> dict:
         seq, frame = self.items[i]
+        raw = self.raw(i)
         s = self.size
         inputs: dict[str, dict[str, torch.Tensor]] = {}
         present: dict[str, dict[str, torch.Tensor]] = {}
         for role in self.roles:
-            agent = self.agent_of_role[role]
             inputs[role], present[role] = {}, {}
             for m in self.modalities:
-                img = None if agent is None else self.reader.load(seq, frame, agent, m, clean=self.clean)
+                img = raw[role, m]
                 if m == "rgb":
-                    x = np.zeros((3, s, s), np.float32) if img is None else normalize_rgb(resize(img, s, "rgb"))
+                    x = np.zeros((3, s, s), np.float32) if img is None else normalize_rgb(img)
                 else:
-                    x = np.zeros((1, s, s), np.float32) if img is None else mm_to_depth(resize(img, s, "depth"))[None]
+                    x = np.zeros((1, s, s), np.float32) if img is None else mm_to_depth(img)[None]
                 inputs[role][m] = torch.from_numpy(x)
                 present[role][m] = torch.tensor(img is not None)
-        label = self.reader.load(seq, frame, self.ego, "label")
+        label = raw["label"]
         if label is None:
             label = np.full((s, s), IGNORE_INDEX, np.uint8)
-        label = torch.from_numpy(resize(label, s, "label").astype(np.int64))
+        label = torch.from_numpy(label.astype(np.int64))
         return {
             "inputs": inputs,
             "present": present,
             "label": label,
             "meta": {"sequence": seq, "index": int(frame["index"])},
         }
+
+    def frame_bytes(self) -> int:
+        """Bytes one frame takes in a :class:`FrameCache` (RGB 3 B/px, depth 2, label 1)."""
+        per_px = sum(3 if m == "rgb" else 2 for m in self.modalities) * len(self.roles) + 1
+        return per_px * self.size * self.size
+
+    def fill_cache(self, threads: int | None = None) -> float:
+        """Decode every frame into the attached cache (threads in parallel: PNG decoding and
+        resizing release the GIL); returns the seconds it took. Frames already cached are free."""
+        import time
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self.cache is None:
+            raise ValueError("no FrameCache attached to this dataset")
+        t0 = time.perf_counter()
+        threads = threads or os.cpu_count() or 1
+        with ThreadPoolExecutor(threads) as pool:
+            for _ in pool.map(self.raw, range(len(self)), chunksize=8):
+                pass
+        return time.perf_counter() - t0
+
+
+class FrameCache:
+    """Decoded, resized images shared by every dataset of a run (train and validation split,
+    teacher and student stage), so that PNGs are decoded once per run and training steps read
+    memory, as ``--cache ram`` does in other trainers. Holds uint8/uint16 arrays at the
+    training size; ``max_bytes`` bounds it (images past the budget are decoded each time)."""
+
+    MISS = object()
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self.nbytes = 0
+        self._items: dict = {}
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        return self._items.get(key, self.MISS)
+
+    def put(self, key, img) -> None:
+        n = 0 if img is None else img.nbytes
+        with self._lock:
+            if key in self._items or self.nbytes + n > self.max_bytes:
+                return
+            img = None if img is None else img.copy() if not img.flags.owndata else img
+            if img is not None:
+                img.setflags(write=False)
+            self._items[key] = img
+            self.nbytes += n
+
+    def fits(self, *datasets: "SegmentationDataset") -> bool:
+        """True when every frame of ``datasets`` fits in the budget (an upper bound: frames
+        shared between datasets are counted for each)."""
+        return sum(len(d) * d.frame_bytes() for d in datasets) <= self.max_bytes
+
+    def __len__(self) -> int:
+        return len(self._items)
 
 
 def collate(samples: Sequence[dict]) -> dict:
