@@ -55,11 +55,7 @@ def write_eval(path: str | Path, result: dict, info: dict, agents: list[str], mo
         **(extra or {}),
     }
     obj = json_safe(obj)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    tmp.replace(path)
+    write_json_atomic(path, obj)
     return obj
 
 
@@ -72,6 +68,31 @@ def _split_list(value: str | None) -> list[str] | None:
     return items
 
 
+def _load_for_eval(checkpoint, data, split: str, device: str):
+    """The model, its info, the dataset's reader, the sequences of ``split`` and the device."""
+    import yaml
+
+    from caml_seg.data.format import DatasetReader
+    from caml_seg.models import load_checkpoint
+    from caml_seg.train import select_device
+
+    dev = select_device(device)
+    model, info = load_checkpoint(checkpoint, dev)
+    reader = DatasetReader(data)
+    if len(reader.info.classes) != info["num_classes"]:
+        raise UsageError(f"the model predicts {info['num_classes']} classes, {reader.root} has "
+                         f"{len(reader.info.classes)}: evaluate on data with the class table it was trained on")
+    sequences = None
+    if split != "all":
+        run_dir = Path(info["path"]).parent
+        try:
+            cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+            sequences = cfg["run"]["split"][split]
+        except (OSError, KeyError, TypeError):
+            raise UsageError(f"--split {split} needs the run's config.yaml next to {info['path']}") from None
+    return model, info, reader, sequences, dev
+
+
 def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all", size: int | None = None,
              batch_size: int = 16, workers: int = 1, device: str = "auto", progress: bool = True):
     """Evaluate a run folder or checkpoint on ``data``; returns ``(result, info, agents, modalities)``.
@@ -80,21 +101,13 @@ def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all",
     ``modalities``: modality names (default: every one the model uses). ``split``: ``all``
     frames of the dataset, or the ``train``/``val`` sequences recorded in the run's config.yaml.
     """
-    import yaml
-
-    from caml_seg.data.format import MODALITIES, DatasetReader
+    from caml_seg.data.format import MODALITIES
     from caml_seg.data.torch_dataset import SegmentationDataset, resolve_roles
-    from caml_seg.models import load_checkpoint
-    from caml_seg.train import make_loader, select_device
+    from caml_seg.train import make_loader
 
-    dev = select_device(device)
-    model, info = load_checkpoint(checkpoint, dev)
+    model, info, reader, sequences, dev = _load_for_eval(checkpoint, data, split, device)
     model_roles = list(dict.fromkeys(r for r, _ in info["inputs"]))
     model_mods = list(dict.fromkeys(m for _, m in info["inputs"]))
-    reader = DatasetReader(data)
-    if len(reader.info.classes) != info["num_classes"]:
-        raise UsageError(f"the model predicts {info['num_classes']} classes, {reader.root} has "
-                         f"{len(reader.info.classes)}: evaluate on data with the class table it was trained on")
     roles = model_roles if agents is None else resolve_roles(reader, agents)
     for r in roles:
         if r not in model_roles:
@@ -108,14 +121,6 @@ def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all",
             raise UsageError(f"unknown modality {m!r}; known: {', '.join(MODALITIES)}")
         if m not in model_mods:
             raise UsageError(f"the {info['variant']} {info['stage']} does not use {m} (it uses {', '.join(model_mods)})")
-    sequences = None
-    if split != "all":
-        run_dir = Path(info["path"]).parent
-        try:
-            cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
-            sequences = cfg["run"]["split"][split]
-        except (OSError, KeyError, TypeError):
-            raise UsageError(f"--split {split} needs the run's config.yaml next to {info['path']}") from None
     ds = SegmentationDataset(data, sequences=sequences, size=size or info["size"], roles=roles, modalities=mods)
     if len(ds) == 0:
         raise UsageError(f"{reader.root} has no labelled frames to evaluate on")
@@ -141,5 +146,80 @@ def run_cli(args) -> int:
     print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {len(ds)} frames, "
           f"agents {','.join(roles)}, modalities {','.join(mods)}:")
     print(format_table(result, [c["name"] for c in info["classes"]]))
+    print(f"wrote {target}")
+    return 0
+
+
+def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = None, batch_size: int = 16,
+                    device: str = "auto", progress: bool = True) -> tuple[list[dict], dict, object]:
+    """Evaluate a model under every input subset it supports (:mod:`caml_seg.input_subsets`).
+
+    The frames are decoded once (into a :class:`~caml_seg.data.torch_dataset.FrameCache`) and
+    each subset is a pass in which the inputs outside it are marked absent. Returns ``(rows,
+    info, dataset)``, a row per subset, full inputs first: ``{"inputs": [[role, modality], ...],
+    "name": ..., **metrics}``.
+    """
+    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset
+    from caml_seg.input_subsets import mask_present, subset_name, supported_subsets
+    from caml_seg.train import make_loader
+
+    model, info, _reader, sequences, dev = _load_for_eval(checkpoint, data, split, device)
+    roles = list(dict.fromkeys(r for r, _ in info["inputs"]))
+    mods = list(dict.fromkeys(m for _, m in info["inputs"]))
+    ds = SegmentationDataset(data, sequences=sequences, size=size or info["size"], roles=roles, modalities=mods,
+                             cache=FrameCache(8 * 2**30))
+    if len(ds) == 0:
+        raise UsageError(f"{ds.root} has no labelled frames to evaluate on")
+    if ds.cache.fits(ds):
+        ds.fill_cache()
+        ds.cached = True
+    loader = make_loader(ds, {"batch_size": batch_size, "workers": 1, "seed": 0}, shuffle=False, device=dev)
+
+    def masked(subset):
+        for batch in loader:
+            yield {**batch, "present": mask_present(batch["present"], subset)}
+
+    rows = []
+    for subset in supported_subsets(info["inputs"]):
+        result = evaluate_model(model, masked(subset), info["num_classes"], dev, progress=progress)
+        rows.append({"inputs": [list(x) for x in subset], "name": subset_name(subset), **result})
+    return rows, info, ds
+
+
+def format_matrix(rows: list[dict], class_names: list[str]) -> str:
+    """A markdown table: one row per input subset, mIoU / aAcc / mAcc and each class's IoU (%)."""
+    def pct(x):
+        return "—" if x is None or x != x else f"{100 * x:.1f}"
+
+    head = ["inputs present", "mIoU", "aAcc", "mAcc", *class_names]
+    lines = ["| " + " | ".join(head) + " |", "|---" + "|---:" * (len(head) - 1) + "|"]
+    for r in rows:
+        cells = [r["name"], pct(r["miou"]), pct(r["aacc"]), pct(r["macc"]), *(pct(v) for v in r["iou"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_json_atomic(path: str | Path, obj) -> None:
+    from caml_seg.metrics import json_safe
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(json_safe(obj), indent=2) + "\n")
+    tmp.replace(path)
+
+
+def run_matrix_cli(args) -> int:
+    """``caml-seg eval --matrix`` (see caml_seg.commands.eval)."""
+    rows, info, ds = evaluate_matrix(args.checkpoint, args.data, split=args.split, size=args.size,
+                                     batch_size=args.batch_size, device=args.device, progress=not args.quiet)
+    names = [c["name"] for c in info["classes"]]
+    target = Path(args.json) if args.json else Path(info["path"]).parent / "eval_matrix.json"
+    write_json_atomic(target, {"classes": names, "variant": info["variant"], "stage": info["stage"],
+                               "checkpoint": info["path"], "data": str(ds.root), "split": args.split,
+                               "sequences": ds.sequences, "frames": len(ds), "rows": rows})
+    print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {len(ds)} frames, "
+          f"under every input subset it supports (IoU in %):")
+    print(format_matrix(rows, names))
     print(f"wrote {target}")
     return 0

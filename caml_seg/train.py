@@ -26,6 +26,7 @@ from pathlib import Path
 import yaml
 
 from caml_seg.errors import DataError, UsageError
+from caml_seg.input_subsets import drop_inputs
 
 PRESETS = ("default", "paper")
 
@@ -156,6 +157,8 @@ def validate_config(cfg: dict) -> dict:
         raise UsageError(f"temperature must be positive (got {cfg['temperature']})")
     if not 0.0 <= cfg["agent_dropout"] < 1.0:
         raise UsageError(f"agent_dropout must be in [0, 1) (got {cfg['agent_dropout']})")
+    if not 0.0 <= cfg["input_dropout"] < 1.0:
+        raise UsageError(f"input_dropout must be in [0, 1) (got {cfg['input_dropout']})")
     if not 0.0 < cfg["val_fraction"] < 1.0:
         raise UsageError(f"val_fraction must be in (0, 1) (got {cfg['val_fraction']})")
     for key in ("train_sequences", "val_sequences"):
@@ -199,12 +202,12 @@ def split_sequences(sequences: list[str], cfg: dict) -> dict:
     return {"by": "sequence", "train": list(train), "val": list(val)}
 
 
-def stage_needs(variant: str, stage: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+def stage_needs(variant: str, stage: str, student_depth: bool = False) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """Roles and modalities a stage must load (the student stage also feeds the teacher)."""
-    from caml_seg.models import VARIANTS
+    from caml_seg.models import VARIANTS, stage_inputs
 
     spec = VARIANTS[variant]
-    inputs = list(spec["student"])
+    inputs = stage_inputs(variant, "student", student_depth)
     if stage == "teacher" or (stage == "student" and spec["teacher"] is not None):
         inputs += spec["teacher"]
     roles = tuple(dict.fromkeys(r for r, _ in inputs))
@@ -381,15 +384,17 @@ class Stage:
     def __init__(self, name, cfg, run_dir, train_ds, val_ds, classes, device, teacher=None):
         import torch
 
-        from caml_seg.models import build_model
+        from caml_seg.models import build_model, stage_inputs
 
         self.name, self.cfg, self.run_dir, self.device = name, cfg, run_dir, device
         self.classes = classes
         self.epochs = stage_epochs(cfg, name)
         self.teacher = teacher
+        custom = name == "student" and cfg["student_depth"]
         self.model = build_model(
             cfg["variant"], name, len(classes), decoder=cfg["decoder"], heads=cfg["heads"],
             depth_max=cfg["depth_max"], pretrained=cfg["pretrained"],
+            inputs=stage_inputs(cfg["variant"], name, student_depth=True) if custom else None,
         ).to(device)
         self.channels_last = device.type == "cuda" and cfg["channels_last"]
         if self.channels_last:
@@ -456,6 +461,8 @@ class Stage:
         from caml_seg.losses import cross_entropy, kd_loss
 
         present = drop_agents(batch["present"], self.cfg["agent_dropout"], self.dropout_gen)
+        if self.name == "student":
+            present = drop_inputs(present, self.model.inputs, self.cfg["input_dropout"], self.dropout_gen)
         with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp):
             logits = self.model(batch["inputs"], present)
             if self.teacher is None:
@@ -588,7 +595,7 @@ def train(cfg: dict, resume: bool = False) -> Path:
 
     cache = FrameCache(int(cfg["cache_gb"] * 2**30)) if cfg["cache_gb"] > 0 else None
     for st in stages:
-        roles, mods = stage_needs(cfg["variant"], st)
+        roles, mods = stage_needs(cfg["variant"], st, cfg["student_depth"])
         common = dict(size=cfg["size"], roles=roles, modalities=mods, clean=cfg["clean"], cache=cache)
         train_ds = SegmentationDataset(data, sequences=split["train"], **common)
         val_ds = SegmentationDataset(data, sequences=split["val"], **common)

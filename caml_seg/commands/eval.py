@@ -13,6 +13,12 @@ alone:
   caml-seg eval runs/caml --data datasets/indoor-s1 --agents ground
 
 The result goes to --json FILE, else to eval.json next to the checkpoint.
+
+--matrix evaluates the model under every subset of its inputs that keeps the ground robot's RGB
+(e.g. a CAML student: ground+drone, then ground alone; an RGB-D student: all 8 subsets) and
+prints one row per subset; the rows go to eval_matrix.json (or --json FILE).
+
+  caml-seg eval runs/caml-dropout --data datasets/indoor-s1 --split val --matrix
 """
 
 
@@ -23,6 +29,8 @@ def register(subparsers):
     p.add_argument("--data", metavar="DIR", required=True, help="dataset folder")
     p.add_argument("--agents", metavar="A[,B]", help="robots present, by name or role (default: all the model uses)")
     p.add_argument("--modalities", metavar="M[,N]", help="modalities present: rgb, depth (default: all it uses)")
+    p.add_argument("--matrix", action="store_true",
+                   help="evaluate under every input subset the model supports (not with --agents/--modalities)")
     p.add_argument("--json", metavar="FILE", help="where to write the result (default: eval.json beside the checkpoint)")
     p.add_argument("--split", choices=["all", "train", "val"], default="all",
                    help="all frames (default) or the run's recorded train/val sequences")
@@ -35,6 +43,11 @@ def register(subparsers):
 
 
 def run(args) -> int:
-    from caml_seg.evaluate import run_cli
+    from caml_seg.errors import UsageError
+    from caml_seg.evaluate import run_cli, run_matrix_cli
 
+    if args.matrix:
+        if args.agents or args.modalities:
+            raise UsageError("--matrix evaluates every input subset: drop --agents and --modalities")
+        return run_matrix_cli(args)
     return run_cli(args)

@@ -32,6 +32,9 @@ teacher: null            # an existing teacher.pt: skip the teacher stage (also 
 temperature: 4.0
 alpha: 0.9
 agent_dropout: 0.0       # chance per sample to drop the aerial robot in training (single-robot robustness)
+input_dropout: 0.0       # student stage: chance per sample to see a random proper subset of its inputs
+                         # (always with the ground RGB) instead of all: one student for every test-time subset
+student_depth: false     # give the student the depth of each robot it sees too (an RGB-D-capable student)
 
 # split (by sequence): val = the last ceil(val_fraction · n) sequences unless listed
 val_fraction: 0.2

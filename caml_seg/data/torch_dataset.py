@@ -239,7 +239,7 @@ class FrameCache:
             self._items[key] = img
             self.nbytes += n
 
-    def fits(self, *datasets: "SegmentationDataset") -> bool:
+    def fits(self, *datasets: SegmentationDataset) -> bool:
         """True when every frame of ``datasets`` fits in the budget (an upper bound: frames
         shared between datasets are counted for each)."""
         return sum(len(d) * d.frame_bytes() for d in datasets) <= self.max_bytes

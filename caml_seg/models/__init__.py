@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from caml_seg.models.checkpoint import load_checkpoint, save_checkpoint
 from caml_seg.models.segmenter import CollaborativeSegmenter
-from caml_seg.models.variants import STAGES, VARIANTS, stages_of
+from caml_seg.models.variants import STAGES, VARIANTS, stage_inputs, stages_of
 
 __all__ = [
     "STAGES",
@@ -23,17 +23,20 @@ __all__ = [
     "count_params",
     "load_checkpoint",
     "save_checkpoint",
+    "stage_inputs",
     "stages_of",
 ]
 
 
 def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "fcn32s", heads: int = 8,
-                depth_max: float = 20.0, pretrained=None) -> CollaborativeSegmenter:
+                depth_max: float = 20.0, pretrained=None, inputs=None) -> CollaborativeSegmenter:
     """The ``stage`` ("teacher" | "student") model of ``variant`` ("fcn" | "aml" | "caml" | "prefusion").
 
     ``decoder`` is "fcn32s" (the paper's) or "fcn16s"/"fcn8s"/"fcn4s" (with skips from the ego
     robot's RGB encoder, for small inputs; see :mod:`caml_seg.models.decoder`);
-    ``pretrained`` a local torchvision ResNet-18 state-dict file loaded into every encoder.
+    ``pretrained`` a local torchvision ResNet-18 state-dict file loaded into every encoder;
+    ``inputs`` ([(role, modality)]) replaces the stage's own inputs (e.g. an RGB-D student from
+    :func:`stage_inputs` with ``student_depth``); it is recorded in ``build_args``.
     """
     from caml_seg.errors import UsageError
 
@@ -42,14 +45,17 @@ def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "f
     if stage not in STAGES:
         raise UsageError(f"unknown stage {stage!r}; known: {', '.join(STAGES)}")
     spec = VARIANTS[variant]
-    inputs = spec[stage]
-    if inputs is None:
+    if spec[stage] is None:
         raise UsageError(f"variant {variant!r} has no {stage} (it trains a single model, the student)")
+    custom = inputs is not None
+    inputs = [tuple(x) for x in inputs] if custom else spec[stage]
     model = CollaborativeSegmenter(inputs, num_classes, fusion_order=spec["fusion_order"], decoder=decoder,
                                    heads=heads, depth_max=depth_max)
     model.variant, model.stage = variant, stage
     model.build_args = {"variant": variant, "stage": stage, "num_classes": int(num_classes), "decoder": decoder,
                         "heads": int(heads), "depth_max": float(depth_max)}
+    if custom:
+        model.build_args["inputs"] = [list(x) for x in inputs]
     if pretrained:
         from caml_seg.models.encoders import load_pretrained, read_torchvision_state_dict
 

@@ -24,3 +24,14 @@ STAGES = ("teacher", "student")
 def stages_of(variant: str) -> list[str]:
     """The stages a variant trains, in order (fcn has only its one model, stored as the student)."""
     return ["student"] if VARIANTS[variant]["teacher"] is None else ["teacher", "student"]
+
+
+def stage_inputs(variant: str, stage: str, student_depth: bool = False) -> list[tuple[str, str]]:
+    """The (role, modality) inputs of a stage; ``student_depth`` gives the student the depth of
+    every robot it sees as well (an RGB-D-capable student, e.g. for input dropout)."""
+    inputs = list(VARIANTS[variant][stage] or [])
+    if stage == "student" and student_depth:
+        for role in dict.fromkeys(r for r, _ in VARIANTS[variant]["student"]):
+            if (role, "depth") not in inputs:
+                inputs.insert(inputs.index((role, "rgb")) + 1, (role, "depth"))
+    return inputs
