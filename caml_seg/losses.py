@@ -1,4 +1,9 @@
-"""Segmentation losses: cross-entropy with ignore label, and pixel-wise knowledge distillation."""
+"""Segmentation losses: cross-entropy with ignore label, and pixel-wise knowledge distillation.
+
+``weight`` (optional, (C,)) weighs each pixel's cross-entropy by its true class, normalised by the
+sum of the weights of the counted pixels (PyTorch's and mmsegmentation's ``class_weight``); with
+no weight every counted pixel weighs 1. The distillation term is never class-weighted.
+"""
 
 from __future__ import annotations
 
@@ -8,22 +13,32 @@ import torch.nn.functional as F
 IGNORE_INDEX = 255
 
 
-def cross_entropy(logits: torch.Tensor, target: torch.Tensor, ignore_index: int = IGNORE_INDEX) -> torch.Tensor:
+def _weighted_ce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, ignore_index: int,
+                 weight: torch.Tensor | None) -> torch.Tensor:
+    ce = F.cross_entropy(logits, target, ignore_index=ignore_index, reduction="none")  # 0 where ignored
+    if weight is None:
+        return ce.sum() / valid.sum()
+    w = weight.to(ce)[target.clamp(0, weight.numel() - 1)] * valid
+    return (ce * w).sum() / w.sum().clamp(min=torch.finfo(ce.dtype).tiny)
+
+
+def cross_entropy(logits: torch.Tensor, target: torch.Tensor, ignore_index: int = IGNORE_INDEX,
+                  weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean cross-entropy over pixels whose label is not ``ignore_index`` (0 when there are none)."""
     valid = target != ignore_index
-    n = valid.sum()
-    if int(n) == 0:
+    if int(valid.sum()) == 0:
         return logits.sum() * 0.0
-    return F.cross_entropy(logits.float(), target, ignore_index=ignore_index, reduction="sum") / n
+    return _weighted_ce(logits.float(), target, valid, ignore_index, weight)
 
 
 def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, target: torch.Tensor,
-            temperature: float = 4.0, alpha: float = 0.9, ignore_index: int = IGNORE_INDEX) -> torch.Tensor:
+            temperature: float = 4.0, alpha: float = 0.9, ignore_index: int = IGNORE_INDEX,
+            weight: torch.Tensor | None = None) -> torch.Tensor:
     """``(1-α)·CE(target, S) + α·T²·KL(softmax(T_logits/T) ‖ softmax(S_logits/T))``.
 
     Both terms are averaged over the pixels whose label is not ignored (the KL summed over
     classes at each pixel). The teacher is not differentiated. Logits are (B, C, H, W),
-    ``target`` (B, H, W) int64.
+    ``target`` (B, H, W) int64. ``weight`` class-weighs the CE term only (module docstring).
     """
     valid = target != ignore_index
     n = valid.sum()
@@ -31,7 +46,7 @@ def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, target: 
         return student_logits.sum() * 0.0
     s = student_logits.float()
     t = teacher_logits.detach().float()
-    ce = F.cross_entropy(s, target, ignore_index=ignore_index, reduction="sum") / n
+    ce = _weighted_ce(s, target, valid, ignore_index, weight)
     log_ps = F.log_softmax(s / temperature, dim=1)
     log_pt = F.log_softmax(t / temperature, dim=1)
     kl = (log_pt.exp() * (log_pt - log_ps)).sum(dim=1)  # (B, H, W)

@@ -157,6 +157,8 @@ def validate_config(cfg: dict) -> dict:
         raise UsageError(f"temperature must be positive (got {cfg['temperature']})")
     if not 0.0 <= cfg["agent_dropout"] < 1.0:
         raise UsageError(f"agent_dropout must be in [0, 1) (got {cfg['agent_dropout']})")
+    if cfg["class_weights"] not in CLASS_WEIGHTS:
+        raise UsageError(f"class_weights must be one of {', '.join(CLASS_WEIGHTS)} (got {cfg['class_weights']!r})")
     if not 0.0 <= cfg["input_dropout"] < 1.0:
         raise UsageError(f"input_dropout must be in [0, 1) (got {cfg['input_dropout']})")
     if not 0.0 < cfg["val_fraction"] < 1.0:
@@ -240,6 +242,31 @@ def make_loader(ds, cfg: dict, shuffle: bool, device, generator=None):
         multiprocessing_context="fork" if workers > 0 and sys.platform == "linux" else None,
         generator=torch.Generator().manual_seed(cfg["seed"]) if workers > 0 else None,
     )
+
+
+CLASS_WEIGHTS = ("none", "median_freq", "inv_sqrt")
+
+
+def class_weights(ds, kind: str, num_classes: int) -> list[float]:
+    """Per-class loss weights from the pixel frequencies f_c of ``ds``'s labels (ignore excluded):
+    ``median_freq`` w_c = median(f) / f_c (Eigen & Fergus), ``inv_sqrt`` w_c = 1 / sqrt(f_c); then
+    scaled so that the average weight per labelled pixel, Σ f_c w_c, is 1. Classes absent from
+    ``ds`` get 0 (they contribute no pixels anyway)."""
+    import numpy as np
+
+    counts = np.zeros(num_classes, np.int64)
+    for i in range(len(ds)):
+        label = ds.raw(i)["label"]
+        if label is not None:
+            counts += np.bincount(label[label < num_classes].ravel(), minlength=num_classes)[:num_classes]
+    if counts.sum() == 0:
+        raise DataError(ds.root, "no labelled pixels to compute class weights from")
+    f = counts / counts.sum()
+    w = np.zeros(num_classes)
+    seen = counts > 0
+    w[seen] = np.median(f[seen]) / f[seen] if kind == "median_freq" else 1.0 / np.sqrt(f[seen])
+    w /= float((f * w).sum())
+    return [float(x) for x in w]
 
 
 def cache_into_memory(cache, datasets, cfg: dict) -> bool:
@@ -390,6 +417,7 @@ class Stage:
         self.classes = classes
         self.epochs = stage_epochs(cfg, name)
         self.teacher = teacher
+        self.class_weight = None  # (C,) tensor from class_weights(), or None: every pixel weighs 1
         custom = name == "student" and cfg["student_depth"]
         self.model = build_model(
             cfg["variant"], name, len(classes), decoder=cfg["decoder"], heads=cfg["heads"],
@@ -466,11 +494,11 @@ class Stage:
         with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp):
             logits = self.model(batch["inputs"], present)
             if self.teacher is None:
-                return cross_entropy(logits, batch["label"])
+                return cross_entropy(logits, batch["label"], weight=self.class_weight)
             with torch.no_grad():
                 t_logits = self.teacher(batch["inputs"], batch["present"])
             return kd_loss(logits, t_logits, batch["label"], temperature=self.cfg["temperature"],
-                           alpha=self.cfg["alpha"])
+                           alpha=self.cfg["alpha"], weight=self.class_weight)
 
     def step(self, batch: dict) -> tuple[float, int]:
         """One optimisation step on a collated batch; returns (loss, frames)."""
@@ -603,10 +631,15 @@ def train(cfg: dict, resume: bool = False) -> Path:
             raise DataError(data, f"no labelled frames in the {'train' if len(train_ds) == 0 else 'validation'} "
                                   f"sequences {split['train'] if len(train_ds) == 0 else split['val']}")
         cache_into_memory(cache, (train_ds, val_ds), cfg)
+        if cfg["class_weights"] != "none" and "class_weights" not in cfg["run"]:
+            cfg["run"]["class_weights"] = class_weights(train_ds, cfg["class_weights"], info.num_classes)
+            _write_yaml_atomic(run_dir / "config.yaml", cfg)
         if st == "student" and cfg["variant"] != "fcn" and teacher is None:
             teacher, _ = load_checkpoint(run_dir / "teacher.pt", device)
         stage = Stage(st, cfg, run_dir, train_ds, val_ds, info.classes, device,
                       teacher=teacher if st == "student" else None)
+        if "class_weights" in cfg["run"]:
+            stage.class_weight = torch.tensor(cfg["run"]["class_weights"], device=device)
         if stage.teacher is not None:
             stage.teacher.eval()
             if stage.channels_last:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -122,3 +124,50 @@ def test_table_prints_percentages_and_nan():
     assert "50.00" in rows["floor"] and "nan" in rows["door"]
     assert "66.67" in table  # aAcc = 2/3
     assert json_safe(r)["iou"][2] is None
+
+
+def test_class_weighted_cross_entropy_matches_hand_computation():
+    # two pixels of class 0, one of class 1, one ignored; logits chosen so each CE is known
+    logits = torch.tensor([[[[2.0, 0.0, 1.0, 5.0]], [[0.0, 0.0, 3.0, 5.0]]]])  # (1, 2, 1, 4)
+    target = torch.tensor([[[0, 0, 1, 255]]])
+    ce = [math.log(1 + math.exp(-2.0)), math.log(2.0), math.log(1 + math.exp(-2.0))]
+    w = torch.tensor([1.0, 4.0])
+    expected = (1 * ce[0] + 1 * ce[1] + 4 * ce[2]) / (1 + 1 + 4)
+    assert float(cross_entropy(logits, target, weight=w)) == pytest.approx(expected, rel=1e-6)
+    assert float(cross_entropy(logits, target)) == pytest.approx(sum(ce) / 3, rel=1e-6)
+    # kd_loss weighs its CE term the same way and leaves the KL term alone
+    t = torch.zeros_like(logits)
+    plain = kd_loss(logits, t, target, alpha=0.5)
+    weighted = kd_loss(logits, t, target, alpha=0.5, weight=w)
+    assert float(weighted - plain) == pytest.approx(0.5 * (expected - sum(ce) / 3), rel=1e-5)
+
+
+def test_class_weights_from_label_frequencies():
+    from caml_seg.train import class_weights
+
+    class Labels:  # what class_weights reads of a dataset: len, raw(i)["label"], root
+        root = "labels"
+
+        def __init__(self, labels):
+            self.labels = labels
+
+        def __len__(self):
+            return len(self.labels)
+
+        def raw(self, i):
+            return {"label": self.labels[i]}
+
+    a = np.array([[0, 0, 0, 0], [0, 0, 1, 255]], np.uint8)
+    b = np.array([[0, 0, 0, 0], [0, 0, 1, 1]], np.uint8)
+    c = np.array([[2, 255, 255, 255]], np.uint8)
+    ds = Labels([a, b, c, None])
+    # counts 12, 3, 1, 0 → f = 12/16, 3/16, 1/16, 0; median of the seen f = 3/16
+    w = class_weights(ds, "median_freq", 4)
+    raw = np.array([0.25, 1.0, 3.0])  # median / f
+    norm = (np.array([12, 3, 1]) / 16 * raw).sum()
+    assert w == pytest.approx([*(raw / norm), 0.0])
+    w = class_weights(ds, "inv_sqrt", 4)
+    raw = 1 / np.sqrt(np.array([12, 3, 1]) / 16)
+    assert w == pytest.approx([*(raw / (np.array([12, 3, 1]) / 16 * raw).sum()), 0.0])
+    # the average weight per labelled pixel is 1
+    assert sum(wc * n for wc, n in zip(w, [12, 3, 1, 0], strict=True)) / 16 == pytest.approx(1.0)
