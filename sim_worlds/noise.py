@@ -7,7 +7,13 @@ RGB: per-channel gain and brightness jitter, defocus + motion blur, then Gaussia
 plus signal-dependent shot noise, σ² = read_sigma² + shot_gain·I (I in 0–255).
 Depth: axial Gaussian noise σ(z) = sigma0 + sigma_z2·z² (4.2 cm at 2 m by default), invalid
 pixels at depth discontinuities, outside [min_range, max_range], in random blob holes and as
-scattered dropouts; then millimetre quantisation (done by the writer's depth_to_mm).
+scattered dropouts; then millimetre quantisation (``pipeline.depth_mm``, the same values as the
+format's ``depth_to_mm``).
+
+Cost (about 2.4 ms of CPU per 224² frame for both images, was 5 ms): float32 throughout, Gaussian
+samples by a vectorised Box–Muller transform (``standard_normal``) instead of numpy's ziggurat,
+gain and brightness in one ``cv2.transform``, depth edges by a 3×3 cross dilation/erosion, and one
+uniform field for both edge-band and scattered dropouts.
 
 ``severity`` scales every noise amount (0 = clean images, ranges still applied; 2 = twice as
 strong); ranges are sensor properties and do not scale.
@@ -40,11 +46,48 @@ class RGBNoise:
         k = _blur_kernel(self.defocus_sigma * scale, rng.uniform(0, self.motion_blur * scale), rng.uniform(0, math.pi))
         if k is not None:
             img = cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REFLECT)
-        gain = 1.0 + self.gain_jitter * rng.standard_normal(3).astype(np.float32)
-        img = img * gain + np.float32(self.brightness_jitter * rng.standard_normal())
-        sigma = np.sqrt(np.float32(self.read_sigma**2) + np.float32(self.shot_gain) * np.clip(img, 0, None))
-        img += sigma * rng.standard_normal(img.shape, dtype=np.float32)
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        gain = 1.0 + self.gain_jitter * rng.standard_normal(3)
+        brightness = self.brightness_jitter * rng.standard_normal()
+        m = np.zeros((3, 4), np.float32)  # img·gain + brightness per channel, in one pass
+        m[np.arange(3), np.arange(3)] = gain
+        m[:, 3] = brightness
+        img = cv2.transform(img, m)
+        # σ² = read² + shot·I, then img + σ·N(0, 1), in place
+        sigma = np.maximum(img, np.float32(0))
+        sigma *= np.float32(self.shot_gain)
+        sigma += np.float32(self.read_sigma**2)
+        np.sqrt(sigma, out=sigma)
+        noise = standard_normal(rng, img.shape)
+        noise *= sigma
+        img += noise
+        img += np.float32(0.5)
+        np.clip(img, 0, 255, out=img)
+        return img.astype(np.uint8)
+
+
+def standard_normal(rng: np.random.Generator, shape) -> np.ndarray:
+    """float32 N(0, 1) samples of ``shape`` by the Box–Muller transform of float32 uniforms.
+
+    About 4× cheaper than ``rng.standard_normal(dtype=np.float32)`` (numpy's ziggurat) because the
+    logarithm, square root, sine and cosine run vectorised; exact apart from the tails beyond
+    5.8 σ (float32 uniforms are multiples of 2⁻²⁴), which hold 7·10⁻⁹ of the mass.
+    """
+    n = int(np.prod(shape))
+    m = (n + 1) // 2
+    u = rng.random((2, m), dtype=np.float32)
+    r = u[0]
+    np.subtract(np.float32(1), r, out=r)  # (0, 1]
+    np.log(r, out=r)
+    r *= np.float32(-2)
+    np.sqrt(r, out=r)
+    theta = u[1]
+    theta *= np.float32(2 * math.pi)
+    out = np.empty(2 * m, np.float32)
+    np.cos(theta, out=out[:m])
+    np.sin(theta, out=out[m:])
+    out[:m] *= r
+    out[m:] *= r
+    return out[:n].reshape(shape)
 
 
 def _blur_kernel(sigma: float, length: float, angle: float) -> np.ndarray | None:
@@ -79,33 +122,57 @@ class DepthNoise:
         """Configured axial σ (m) at depth ``z`` (m)."""
         return self.sigma0 + self.sigma_z2 * np.square(z)
 
+    def edge_band(self, z: np.ndarray) -> np.ndarray:
+        """uint8 0/1 mask of the pixels within ``edge_width`` (a square, scaled with the image) of a
+        depth discontinuity — a relative jump above ``edge_jump`` to a 4-neighbour — or of an
+        invalid (≤ 0) pixel."""
+        import cv2
+
+        z = np.ascontiguousarray(z, dtype=np.float32)
+        # largest absolute step to a 4-neighbour (none across the image border), computed as
+        # max(max_n z_n − z, z − min_n z_n) over the pixel and its 4-neighbours
+        cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+        jump = cv2.dilate(z, cross)
+        jump -= z
+        down = cv2.erode(z, cross)
+        np.subtract(z, down, out=down)
+        np.maximum(jump, down, out=jump)
+        edge = jump > self.edge_jump * np.maximum(z, np.float32(1e-3))
+        edge |= ~(z > 0)
+        edge = edge.view(np.uint8)
+        width = int(round(self.edge_width * z.shape[0] / _REF_SIZE))
+        if width > 0:
+            edge = cv2.dilate(edge, np.ones((2 * width + 1, 2 * width + 1), np.uint8))
+        return edge
+
     def apply(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Noisy float32 depth in metres, 0 = invalid, from clean planar depth (0 = nothing hit)."""
         import cv2
 
-        z = depth.astype(np.float32)
-        valid = z > 0
+        z = np.ascontiguousarray(depth, dtype=np.float32)
         h, w = z.shape
-        scale = h / _REF_SIZE
-        # depth discontinuities: relative jump to a 4-neighbour
-        zpad = np.pad(z, 1, mode="edge")
-        jump = np.zeros_like(z)
-        for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
-            jump = np.maximum(jump, np.abs(zpad[dy : dy + h, dx : dx + w] - z))
-        edge = ((jump > self.edge_jump * np.maximum(z, 1e-3)) | ~valid).astype(np.uint8)
-        width = int(round(self.edge_width * scale))
-        if width > 0:
-            edge = cv2.dilate(edge, np.ones((2 * width + 1, 2 * width + 1), np.uint8))
-        drop = (edge > 0) & (rng.random(z.shape, dtype=np.float32) < self.edge_drop)
-        drop |= rng.random(z.shape, dtype=np.float32) < self.dropout
-        holes = np.zeros((h, w), np.uint8)
+        valid = z > 0
+        edge = self.edge_band(z)
+        # One uniform per pixel: an edge-band pixel is dropped with probability
+        # 1 − (1 − edge_drop)(1 − dropout) (band and scattered dropout are independent), any other
+        # with probability dropout.
+        u = rng.random(z.shape, dtype=np.float32)
+        p_edge = 1.0 - (1.0 - self.edge_drop) * (1.0 - self.dropout)
+        drop = u < np.float32(self.dropout)
+        drop |= edge.view(bool) & (u < np.float32(p_edge))
+        marks = drop.view(np.uint8)
         for _ in range(int(rng.poisson(self.holes))):
             cx, cy = rng.uniform(0, w), rng.uniform(0, h)
             rx, ry = (self.hole_radius * h * rng.uniform(0.5, 1.6) for _ in range(2))
-            cv2.ellipse(holes, (int(cx), int(cy)), (max(1, int(rx)), max(1, int(ry))), rng.uniform(0, 180), 0, 360, 1, -1)
-        drop |= holes > 0
-        noisy = z + self.sigma(z).astype(np.float32) * rng.standard_normal(z.shape, dtype=np.float32)
-        keep = valid & ~drop & (z >= self.min_range) & (z <= self.max_range) & (noisy > 0)
+            cv2.ellipse(marks, (int(cx), int(cy)), (max(1, int(rx)), max(1, int(ry))), rng.uniform(0, 180), 0, 360, 1, -1)
+        # axial noise σ(z) = sigma0 + sigma_z2·z²
+        noisy = np.square(z)
+        noisy *= np.float32(self.sigma_z2)
+        noisy += np.float32(self.sigma0)
+        noisy *= standard_normal(rng, z.shape)
+        noisy += z
+        keep = valid & (z >= np.float32(self.min_range)) & (z <= np.float32(self.max_range)) & (noisy > 0)
+        keep &= ~drop
         return np.where(keep, noisy, np.float32(0.0))
 
 

@@ -137,6 +137,89 @@ def test_depth_noise_sigma_at_2m_matches_configuration(dataset):
     assert abs(measured - expected) <= 0.25 * expected, (measured, expected)
 
 
+def test_stamps_are_never_negative(dataset):
+    """Clock jitter must not put a robot's first stamp before the start of the recording."""
+    world, root = dataset
+    _, _, frames = _frames(root)
+    stamps = [a["stamp"] for f in frames for a in f["agents"].values()]
+    assert min(stamps) >= 0.0, (world, min(stamps))
+
+
+def test_gaussian_samples_are_standard_normal():
+    from sim_worlds.noise import standard_normal
+
+    x = standard_normal(np.random.default_rng(1), (301, 333))  # an odd count: one pair half used
+    assert x.shape == (301, 333) and x.dtype == np.float32
+    x = x.astype(np.float64)
+    assert abs(x.mean()) < 0.01 and abs(x.std() - 1) < 0.01
+    # tail masses of N(0, 1), by hand: P(|x| > 1) = 0.3173, P(|x| > 2) = 0.0455, P(|x| > 3) = 0.0027
+    for k, p in ((1, 0.3173), (2, 0.0455), (3, 0.0027)):
+        assert abs(np.mean(np.abs(x) > k) - p) < 4 * np.sqrt(p / x.size) + 1e-4, k
+    assert abs(np.mean(x**4) - 3) < 0.05  # kurtosis
+    a, b = (standard_normal(np.random.default_rng(7), (5, 7)) for _ in range(2))
+    assert np.array_equal(a, b)
+
+
+def test_rgb_noise_variance_is_read_plus_shot():
+    """On a flat image (blur changes nothing there) without colour jitter, the residual variance
+    is read_sigma² + shot_gain·I and the mean stays I."""
+    from sim_worlds.noise import RGBNoise
+
+    model = RGBNoise(gain_jitter=0.0, brightness_jitter=0.0)
+    for level in (40, 160):
+        img = np.full((224, 224, 3), level, np.uint8)
+        noisy = model.apply(img, np.random.default_rng(level)).astype(np.float64)
+        var = 5.0**2 + 0.3 * level  # the documented defaults, by hand
+        assert abs(noisy.mean() - level) < 0.1
+        assert abs(noisy.var() - var) < 0.03 * var, (level, noisy.var(), var)
+
+
+def test_depth_edges_band_and_dropout_rates():
+    from sim_worlds.noise import DepthNoise
+
+    model = DepthNoise(holes=0.0)
+    rng = np.random.default_rng(0)
+    z = (1.0 + rng.random((224, 224)) * 3).astype(np.float32)
+    z[rng.random(z.shape) < 0.05] = 0
+    z[:, 100:] += 0.5 * (rng.random(124) < 0.5)  # random steps between columns
+    # reference edge band, written out: relative jump to a 4-neighbour (edge padding), or invalid,
+    # dilated by round(1.5) = 2 px with a square
+    h, w = z.shape
+    zp = np.pad(z, 1, mode="edge")
+    jump = np.zeros_like(z)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        jump = np.maximum(jump, np.abs(zp[dy:dy + h, dx:dx + w] - z))
+    edge = (jump > 0.05 * np.maximum(z, np.float32(1e-3))) | (z <= 0)
+    ep = np.pad(edge, 2)
+    band = np.zeros_like(edge)
+    for dy in range(5):
+        for dx in range(5):
+            band |= ep[dy:dy + h, dx:dx + w]
+    assert np.array_equal(model.edge_band(z).astype(bool), band)
+
+    # drop rates on a wall with a step: 0.7 edge drop and 1 % dropout, independent
+    wall = np.full((224, 224), 2.0, np.float32)
+    wall[:, 112:] = 3.0
+    cols = np.zeros(224, bool)
+    cols[109:115] = True  # band: the two step columns 111, 112 ± 2 px
+    dropped = np.mean([model.apply(wall, np.random.default_rng(s)) == 0 for s in range(20)], axis=0)
+    assert abs(dropped[:, cols].mean() - (1 - 0.3 * 0.99)) < 0.01
+    assert abs(dropped[:, ~cols].mean() - 0.01) < 0.002
+
+
+def test_depth_mm_equals_the_format_quantisation():
+    from caml_seg.data.format import depth_to_mm
+    from sim_worlds.pipeline import depth_mm
+
+    rng = np.random.default_rng(0)
+    d = (rng.random((97, 131)) * 70 - 1).astype(np.float32)
+    d.flat[:9] = [np.inf, -np.inf, np.nan, 0.0, -0.0, 65.535, 65.5354, 0.0005, 0.0015]
+    d[rng.random(d.shape) < 0.1] = 0
+    d[5] = np.float32(1.2345) + np.arange(131, dtype=np.float32) * np.float32(0.0005)  # halves of a mm
+    with np.errstate(invalid="ignore"):
+        assert np.array_equal(depth_mm(d), depth_to_mm(d))
+
+
 def test_clean_depth_is_planar_depth_to_the_mm(dataset):
     """Cast rays with mujoco.mj_ray through pixel centres and compare with the stored clean depth."""
     from sim_worlds.mj import mujoco as mj
