@@ -107,7 +107,8 @@ class SequenceSim:
         self.stamps, self.kept = {}, {}
         for name in ("ground", "drone"):
             clock: AgentClock = s.clocks[name]
-            self.stamps[name], self.kept[name] = clock.stamps(self.times, crng)
+            stamps, self.kept[name] = clock.stamps(self.times, crng)
+            self.stamps[name] = np.maximum(stamps, 0.0)  # jitter would put some first stamps before 0
         both_lost = ~self.kept["ground"] & ~self.kept["drone"]
         self.kept["ground"] |= both_lost  # a frame keeps at least the ego robot
         self.rgb_noise, self.depth_noise = s.noise.effective()
@@ -128,8 +129,6 @@ class SequenceSim:
 
     def frame(self, i: int) -> dict:
         """The agents entry of DatasetWriter.write_frame for frame ``i`` (noise applied)."""
-        from caml_seg.data.format import depth_to_mm
-
         views = self.render(i)
         nrng = self.settings.rng(self.index, _FRAME, i)
         agents = {}
@@ -138,10 +137,10 @@ class SequenceSim:
                 continue
             e = {"stamp": float(self.stamps[name][i]), "K": self.K[name], "T_world_cam": v["T_world_cam"],
                  "label": v["label"]}
-            clean_mm = depth_to_mm(v["depth"])
+            clean_mm = depth_mm(v["depth"])
             if name == "ground":
                 e["rgb"] = self.rgb_noise.apply(v["rgb"], nrng)
-                e["depth"] = depth_to_mm(self.depth_noise.apply(v["depth"], nrng))
+                e["depth"] = depth_mm(self.depth_noise.apply(v["depth"], nrng))
                 e["clean_rgb"] = v["rgb"]
                 e["clean_depth"] = clean_mm
             else:
@@ -152,6 +151,20 @@ class SequenceSim:
 
     def close(self):
         self.renderer.close()
+
+
+def depth_mm(depth_m: np.ndarray) -> np.ndarray:
+    """``caml_seg.data.format.depth_to_mm`` (the same values, tested) for float32 metres, ten times
+    faster: no boolean indexing. ``x = d·1000`` is exact in float64 for float32 ``d``, so
+    ``x ≤ 65535`` is the same test as ``d ≤ 65.535``; NaN, inf, non-positive and out-of-range
+    values become 0."""
+    import cv2
+
+    x = np.multiply(np.asarray(depth_m, np.float32), 1000.0, dtype=np.float64)
+    cv2.threshold(x, 65535.0, 0, cv2.THRESH_TOZERO_INV, dst=x)  # > 65.535 m (and inf) → 0
+    cv2.threshold(x, 0, 0, cv2.THRESH_TOZERO, dst=x)  # ≤ 0 (and NaN) → 0
+    np.rint(x, out=x)
+    return x.astype(np.uint16)
 
 
 def _writer(out: Path, s: Settings):
@@ -204,6 +217,9 @@ def _init_worker(queue, threads: int, parent: int):
     _die_with_parent(parent)
     _QUEUE = queue
     os.environ.setdefault("LP_NUM_THREADS", str(threads))  # share the cores between workers' rasterisers
+    import cv2
+
+    cv2.setNumThreads(threads)  # and between their noise filters
 
 
 def _worker(args):
@@ -274,26 +290,38 @@ def generate(out_dir, world: str = "indoor", frames: int = 100, size: int = 128,
     return out
 
 
-def sequence_fps(settings: Settings, index: int, frames: int, render_only: bool) -> tuple[int, float]:
-    """Time ``frames`` frames of one sequence: rendering only, or the full frame (noise+encode+write)
-    into a scratch folder. Returns (frames, seconds) excluding scene construction."""
+def sequence_timings(settings: Settings, index: int, frames: int, rounds: int = 1, sync=None) -> list[dict]:
+    """Time one sequence's ``frames`` frames ``rounds`` times each way, alternating: rendering
+    only (the ceiling), then the full frame (render, noise, encode, write into a scratch folder).
+    Scene construction and one warm-up render of each camera are excluded. ``sync`` (a barrier
+    shared by the processes measured together) keeps every process in the same phase, so that
+    a ceiling is never timed beside another process's full frames.
+
+    Returns one ``{"mode": "render"|"full", "round", "frames", "wall_s", "cpu_s"}`` per phase;
+    ``cpu_s`` is this process's CPU time (all its threads, the rasteriser's included).
+    """
     import tempfile
 
     sim = SequenceSim(settings, index)
+    out = []
     try:
-        if render_only:
-            t = time.perf_counter()
-            for i in range(frames):
-                sim.render(i % settings.frames)
-            return frames, time.perf_counter() - t
-        with tempfile.TemporaryDirectory() as tmp:
-            w = _writer(Path(tmp), settings)
-            name = settings.sequence_names[index]
-            t = time.perf_counter()
-            for i in range(frames):
-                w.write_frame(name, i, float(sim.times[i % settings.frames]), sim.frame(i % settings.frames))
-            return frames, time.perf_counter() - t
+        sim.render(0)
+        name = settings.sequence_names[index]
+        for r in range(rounds):
+            for mode in ("render", "full"):
+                if sync is not None:
+                    sync.wait()
+                with tempfile.TemporaryDirectory() as tmp:
+                    w = _writer(Path(tmp), settings)
+                    t, c = time.perf_counter(), time.process_time()
+                    for i in range(frames):
+                        k = i % settings.frames
+                        if mode == "render":
+                            sim.render(k)
+                        else:
+                            w.write_frame(name, i, float(sim.times[k]), sim.frame(k))
+                    wall, cpu = time.perf_counter() - t, time.process_time() - c
+                out.append({"mode": mode, "round": r, "frames": frames, "wall_s": wall, "cpu_s": cpu})
     finally:
         sim.close()
-
-
+    return out
