@@ -133,7 +133,9 @@ def main(argv=None) -> int:
             print(f"| {variant} | {stage} | {fill} | {r['workers']} | {r['pipeline_frames_per_s']:.1f} | {r['memory_frames_per_s']:.1f} | "
                   f"{100 * r['pipeline_cost']:.1f} % |", flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps({"data": str(data), "rows": rows}, indent=2) + "\n")
+        from caml_seg.data.format import write_bytes_atomic
+
+        write_bytes_atomic(Path(args.json), (json.dumps({"data": str(data), "rows": rows}, indent=2) + "\n").encode())
     return 0
 
 

@@ -29,3 +29,7 @@ class DataError(CamlSegError):
         self.path = Path(path)
         self.message = message
         super().__init__(f"{self.path}: {message}")
+
+    def __reduce__(self):
+        # pickled across processes (worker pools) with both arguments, not the joined message
+        return type(self), (self.path, self.message)

@@ -15,23 +15,33 @@ import os
 import sys
 from pathlib import Path
 
-from caml_seg.errors import UsageError
+from caml_seg.errors import DataError, UsageError
 
 
 def evaluate_model(model, loader, num_classes: int, device, channels_last: bool = False, amp: bool = False,
-                   progress: bool = True) -> dict:
-    """Confusion-matrix metrics of ``model`` over every batch of ``loader``."""
+                   progress: bool = True, skips=None) -> dict:
+    """Confusion-matrix metrics of ``model`` over every batch of ``loader``.
+
+    Frames the batches skipped for bad data are counted into ``skips`` (a
+    :class:`~caml_seg.data.torch_dataset.SkipLog`; by default the loader's dataset's), or without
+    one raise their DataError."""
     import torch
     from tqdm import tqdm
 
+    from caml_seg.data.torch_dataset import take_skips
     from caml_seg.metrics import ConfusionMatrix
     from caml_seg.train import to_device
+
+    if skips is None:
+        skips = getattr(getattr(loader, "dataset", None), "skips", None)
 
     cm = ConfusionMatrix(num_classes)
     was_training = model.training
     model.eval()
     with torch.inference_mode():
         for batch in tqdm(loader, desc="eval", unit="batch", disable=not progress, leave=False, file=sys.stderr):
+            if not take_skips(batch, skips):
+                continue
             b = to_device(batch, device, channels_last)
             with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
                 logits = model(b["inputs"], b["present"])
@@ -74,14 +84,13 @@ def _load_for_eval(checkpoint, data, split: str, device: str):
 
     from caml_seg.data.format import DatasetReader
     from caml_seg.models import load_checkpoint
+    from caml_seg.models.checkpoint import check_classes
     from caml_seg.train import select_device
 
     dev = select_device(device)
     model, info = load_checkpoint(checkpoint, dev)
     reader = DatasetReader(data)
-    if len(reader.info.classes) != info["num_classes"]:
-        raise UsageError(f"the model predicts {info['num_classes']} classes, {reader.root} has "
-                         f"{len(reader.info.classes)}: evaluate on data with the class table it was trained on")
+    check_classes(info, reader.info.classes, reader.root)
     sequences = None
     if split != "all":
         run_dir = Path(info["path"]).parent
@@ -94,15 +103,19 @@ def _load_for_eval(checkpoint, data, split: str, device: str):
 
 
 def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all", size: int | None = None,
-             batch_size: int = 16, workers: int = 1, device: str = "auto", progress: bool = True):
-    """Evaluate a run folder or checkpoint on ``data``; returns ``(result, info, agents, modalities)``.
+             batch_size: int = 16, workers: int = 1, device: str = "auto", progress: bool = True,
+             skip_bad: bool = False):
+    """Evaluate a run folder or checkpoint on ``data``; returns ``(result, info, agents, modalities,
+    dataset)``.
 
     ``agents``: agent names or roles to keep present (default: every robot the model uses);
     ``modalities``: modality names (default: every one the model uses). ``split``: ``all``
     frames of the dataset, or the ``train``/``val`` sequences recorded in the run's config.yaml.
+    ``skip_bad``: frames with bad files are skipped and counted in ``dataset.skips`` instead of
+    stopping the evaluation with a DataError.
     """
     from caml_seg.data.format import MODALITIES
-    from caml_seg.data.torch_dataset import SegmentationDataset, resolve_roles
+    from caml_seg.data.torch_dataset import SegmentationDataset, SkipLog, resolve_roles
     from caml_seg.train import make_loader
 
     model, info, reader, sequences, dev = _load_for_eval(checkpoint, data, split, device)
@@ -121,7 +134,8 @@ def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all",
             raise UsageError(f"unknown modality {m!r}; known: {', '.join(MODALITIES)}")
         if m not in model_mods:
             raise UsageError(f"the {info['variant']} {info['stage']} does not use {m} (it uses {', '.join(model_mods)})")
-    ds = SegmentationDataset(data, sequences=sequences, size=size or info["size"], roles=roles, modalities=mods)
+    ds = SegmentationDataset(data, sequences=sequences, size=size or info["size"], roles=roles, modalities=mods,
+                             skips=SkipLog() if skip_bad else None)
     if len(ds) == 0:
         raise UsageError(f"{reader.root} has no labelled frames to evaluate on")
     cfg = {"batch_size": batch_size, "workers": workers, "seed": 0}
@@ -137,15 +151,23 @@ def run_cli(args) -> int:
     result, info, roles, mods, ds = evaluate(
         args.checkpoint, args.data, agents=_split_list(args.agents), modalities=_split_list(args.modalities),
         split=args.split, size=args.size, batch_size=args.batch_size, workers=args.workers, device=args.device,
-        progress=not args.quiet,
+        progress=not args.quiet, skip_bad=args.skip_bad,
     )
+    skips = ds.skips
+    frames = len(ds) if skips is None else sum(ds.frame_key(i) not in skips for i in range(len(ds)))
+    if frames == 0:
+        raise DataError(ds.root, f"every frame was skipped, nothing was evaluated\n{skips.report()}")
     target = Path(args.json) if args.json else Path(info["path"]).parent / "eval.json"
-    write_eval(target, result, info, roles, mods,
-               extra={"data": str(ds.root), "split": args.split, "sequences": ds.sequences,
-                      "checkpoint": info["path"], "frames": len(ds)})
-    print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {len(ds)} frames, "
+    extra = {"data": str(ds.root), "split": args.split, "sequences": ds.sequences, "checkpoint": info["path"],
+             "frames": frames}
+    if skips is not None:
+        extra["skipped"] = [{"file": path, "reason": why} for path, why in skips.frames.values()]
+    write_eval(target, result, info, roles, mods, extra=extra)
+    print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {frames} frames, "
           f"agents {','.join(roles)}, modalities {','.join(mods)}:")
     print(format_table(result, [c["name"] for c in info["classes"]]))
+    if skips is not None:
+        print(f"caml-seg eval: {skips.report()}", file=sys.stderr)
     print(f"wrote {target}")
     return 0
 

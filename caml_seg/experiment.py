@@ -55,7 +55,7 @@ def dataset_for(world: str, frames: int, sequences: int, size: int, seed: int, p
     if not marker.exists():
         sim_worlds.generate(out, world=world, frames=frames, size=size, seed=seed, sequences=sequences,
                             workers=2, progress=progress)
-        marker.write_text("done\n")
+        write_bytes_atomic(marker, b"done\n")
     return out
 
 
@@ -167,7 +167,7 @@ def write_plots(results: dict, folder: Path) -> list[Path]:
     ax.legend()
     fig.tight_layout()
     bar = folder / "results_bar.png"
-    fig.savefig(bar, dpi=110)
+    _savefig_atomic(fig, bar)
     plt.close(fig)
 
     fig, axes = plt.subplots(1, len(worlds), figsize=(5 * len(worlds), 3.6), squeeze=False)
@@ -182,9 +182,17 @@ def write_plots(results: dict, folder: Path) -> list[Path]:
         ax.legend(fontsize=8)
     fig.tight_layout()
     curves = folder / "results_curves.png"
-    fig.savefig(curves, dpi=110)
+    _savefig_atomic(fig, curves)
     plt.close(fig)
     return [bar, curves]
+
+
+def _savefig_atomic(fig, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def write_report(results: dict, path: Path, command: str) -> None:

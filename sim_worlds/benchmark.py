@@ -15,7 +15,6 @@ printed too: unlike frames per second they hardly depend on what else the machin
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import time
@@ -85,9 +84,12 @@ def main(argv=None) -> int:
               f" {r['render_only_cpu_ms']:.1f} ms  ({a.workers} workers, {a.frames} frames each, median of {a.rounds})",
               flush=True)
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump({"rows": rows, "cpus": os.cpu_count(), "load": os.getloadavg(),
-                       "time": time.strftime("%Y-%m-%d %H:%M")}, f, indent=1)
+        from pathlib import Path
+
+        from caml_seg.data.format import write_json_atomic
+
+        write_json_atomic(Path(a.json), {"rows": rows, "cpus": os.cpu_count(), "load": os.getloadavg(),
+                                         "time": time.strftime("%Y-%m-%d %H:%M")})
     return 0
 
 

@@ -99,8 +99,12 @@ def make_gallery(out: Path, size: int = 100, seeds=(0, 1), frames=(10, 60)) -> P
                 blocks += [r, np.full((2, w, 3), 255, np.uint8)]
     w = blocks[0].shape[1]
     img = np.concatenate([column_titles(w, size)] + blocks + [legend(w)], 0)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    from caml_seg.data.format import write_bytes_atomic
+
+    ok, png = cv2.imencode(".png", img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:
+        raise ValueError(f"could not encode the gallery image {out}")
+    write_bytes_atomic(out, png.tobytes())
     return out
 
 

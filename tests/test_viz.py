@@ -328,7 +328,8 @@ def test_view_matches_the_files_on_disk(viewed, world):
 
 
 def test_recording_is_streamed_to_disk_while_logging(world, tmp_path):
-    """Frames reach the file as they are logged, not at the end."""
+    """Frames reach the disk as they are logged, not at the end (under a temporary name, which
+    becomes the recording's path when it is complete)."""
     from caml_seg.data.format import DatasetReader
     from caml_seg.viz.blueprint import default_blueprint
     from caml_seg.viz.sinks import Sink, parse_target
@@ -341,13 +342,15 @@ def test_recording_is_streamed_to_disk_while_logging(world, tmp_path):
 
     def progress(_):
         rec.flush()
-        sizes.append(rrd.stat().st_size)
+        sizes.append(sink.partial.stat().st_size)
+        assert not rrd.exists()
 
     reader = DatasetReader(world / "ds")
     stats = stream(rec, reader, reader.sequences, progress=progress)
     sink.close()
     assert stats.frames == len(SEQS) * FRAMES
     assert all(b > a for a, b in zip(sizes, sizes[1:], strict=False)), sizes
+    assert rrd.stat().st_size >= sizes[-1] and not sink.partial.exists()
 
 
 # --------------------------------------------------------------------------- sinks and bad input

@@ -38,6 +38,9 @@ def register(subparsers):
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip frames with bad files (corrupt PNG, wrong size, labels outside the class table, ...) "
+                        "and report them at the end, instead of stopping at the first")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -49,5 +52,7 @@ def run(args) -> int:
     if args.matrix:
         if args.agents or args.modalities:
             raise UsageError("--matrix evaluates every input subset: drop --agents and --modalities")
+        if args.skip_bad:
+            raise UsageError("--skip-bad is not supported with --matrix")
         return run_matrix_cli(args)
     return run_cli(args)

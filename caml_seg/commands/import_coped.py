@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -94,5 +93,7 @@ def run(args: argparse.Namespace) -> int:
         print(format_summary(report, opts.max_dt, opts.ground, opts.aerial))
         print(f"wrote {report.frames} frame(s) to {opts.out}; check with: caml-seg check-data {opts.out}", file=sys.stderr)
     if args.json:
-        Path(args.json).write_text(json.dumps(summary_dict(report), indent=1) + "\n")
+        from caml_seg.data.format import write_json_atomic
+
+        write_json_atomic(Path(args.json), summary_dict(report))
     return 0

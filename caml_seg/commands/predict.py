@@ -37,23 +37,15 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def load_models(paths: list[str], dataset, device):
     """NamedModels for ``paths``, checked against the dataset's class table."""
-    import sys
-
-    from caml_seg.errors import DataError
     from caml_seg.models import load_checkpoint
+    from caml_seg.models.checkpoint import check_classes
     from caml_seg.viz.cli import model_names
     from caml_seg.viz.stream import NamedModel
 
     models = []
     for name, path in zip(model_names(paths), paths, strict=True):
         model, info = load_checkpoint(path, device=device)
-        if info["num_classes"] != dataset.num_classes:
-            raise DataError(info["path"], f"predicts {info['num_classes']} classes, but {dataset.name} has "
-                                          f"{dataset.num_classes}: it was trained on another class table")
-        names = [c["name"] for c in info.get("classes") or []]
-        if names and names != dataset.class_names:
-            print(f"caml-seg predict: warning: {info['path']} was trained with classes {names}, "
-                  f"the dataset has {dataset.class_names}", file=sys.stderr)
+        check_classes(info, dataset.classes, f"the dataset {dataset.name!r}")
         models.append(NamedModel(name, model, info))
     return models
 

@@ -12,12 +12,18 @@ import numpy as np
 from caml_seg.data.format import (
     IGNORE_INDEX,
     DatasetInfo,
+    DatasetReader,
     image_path,
     read_png,
     validate_frame,
     validate_info,
 )
 from caml_seg.errors import DataError
+
+#: how far (as a fraction of the image side) the principal point may lie from the image centre
+#: before an image is taken not to fit its frame's K. An image resized by 1.5x or more without
+#: scaling K (or K of another resolution) lands outside; real cameras are within a few percent.
+PRINCIPAL_POINT_TOLERANCE = 0.2
 
 
 @dataclass(frozen=True)
@@ -111,6 +117,7 @@ def _check_sequence(
         for agent, entry in frame["agents"].items():
             frame_size = None
             found_modality = False
+            k_checked = False  # K and meta.size are checked once per agent and frame
             for kind in (*modalities[agent], "label"):
                 primary = image_path(root, sequence, agent, kind, entry["file"])
                 clean = image_path(root, sequence, agent, kind, entry["file"], clean=True)
@@ -137,13 +144,16 @@ def _check_sequence(
                         problems.append(Problem(path, f"size {_wh(shape)} differs from this frame's other images {_wh(frame_size)}"))
                     elif shape != expected:
                         problems.append(Problem(path, f"size {_wh(shape)} differs from this agent's first frame {_wh(expected)}"))
+                    elif path is primary and not k_checked:
+                        k_checked = True
+                        problem = intrinsics_problem(entry["K"], shape) or meta_size_problem(info.meta, shape)
+                        if problem:
+                            problems.append(Problem(path, problem))
                     if kind == "label":
                         summary.labeled += agent == info.ego
-                        bad = np.unique(img[(img >= num_classes) & (img != IGNORE_INDEX)])
-                        if bad.size:
-                            problems.append(
-                                Problem(path, f"label ids {bad.tolist()} are outside the class table (0..{num_classes - 1}, 255 = ignore)")
-                            )
+                        problem = label_problem(img, num_classes)
+                        if problem:
+                            problems.append(Problem(path, problem))
             if not found_modality:
                 problems.append(
                     Problem(
@@ -159,3 +169,79 @@ def _check_sequence(
 
 def _wh(shape: tuple[int, int]) -> str:
     return f"{shape[1]}x{shape[0]}"
+
+
+def intrinsics_problem(K, shape: tuple[int, int]) -> str | None:
+    """Why an image of ``shape`` (H, W) does not fit the intrinsics ``K``, or None when it does."""
+    h, w = shape
+    cx, cy = float(K[0][2]), float(K[1][2])
+    tol = PRINCIPAL_POINT_TOLERANCE
+    if abs(cx + 0.5 - w / 2) <= tol * w and abs(cy + 0.5 - h / 2) <= tol * h:
+        return None
+    return (f"size {_wh(shape)} does not fit the frame's K: its principal point ({cx:g}, {cy:g}) is far from "
+            f"the image centre ({(w - 1) / 2:g}, {(h - 1) / 2:g}) (an image resized without scaling K?)")
+
+
+def meta_size_problem(meta: dict, shape: tuple[int, int]) -> str | None:
+    """Why ``shape`` disagrees with the side ``meta["size"]`` that a synthetic dataset.json records."""
+    size = meta.get("size")
+    if isinstance(size, int) and not isinstance(size, bool) and tuple(shape) != (size, size):
+        return f"size {_wh(shape)} differs from the {size}x{size} that dataset.json (meta.size) records"
+    return None
+
+
+def label_problem(label: np.ndarray, num_classes: int) -> str | None:
+    """Why a label image does not fit the class table, or None when every id is a class or 255."""
+    counts = np.bincount(label.ravel(), minlength=256)
+    counts[IGNORE_INDEX] = 0
+    bad = np.flatnonzero(counts[num_classes:]) + num_classes
+    if bad.size:
+        return f"label ids {bad.tolist()} are outside the class table (0..{num_classes - 1}, 255 = ignore)"
+    return None
+
+
+def read_agent(reader: DatasetReader, sequence: str, frame: dict, agent: str, kinds, clean: bool = False) -> dict:
+    """The images ``kinds`` of ``agent`` at ``frame`` (``{kind: array | None}``, None where absent),
+    read and checked together; a :class:`DataError` naming the file when
+
+    - the agent is listed at the frame but none of its modalities' images exist,
+    - an image is corrupt, truncated or of the wrong type (:func:`read_png`),
+    - the images differ in size, or do not fit the frame's K or dataset.json's ``meta.size``,
+    - a label holds ids outside the class table.
+
+    ``clean``: read the noise-free copies of rgb and depth.
+    """
+    entry = frame["agents"].get(agent)
+    if entry is None:
+        return dict.fromkeys(kinds)
+    info = reader.info
+    modalities = info.agent(agent).modalities
+    if not any(reader.path(sequence, agent, m, entry["file"]).exists() for m in modalities):
+        raise DataError(reader.path(sequence, agent, modalities[0], entry["file"]),
+                        f"missing: agent '{agent}' is listed at frame {frame['index']} of {sequence} but none "
+                        f"of its {'/'.join(modalities)} images '{entry['file']}.png' exist")
+    images = {k: reader.load(sequence, frame, agent, k, clean=clean and k != "label") for k in kinds}
+    shapes = {k: img.shape[:2] for k, img in images.items() if img is not None}
+    if not shapes:
+        return images
+
+    def path(kind):
+        return reader.path(sequence, agent, kind, entry["file"], clean=clean and kind != "label")
+
+    # the size the frame's images should have: the most common one, the one nearest K on a tie
+    K = entry["K"]
+    found = list(shapes.values())
+    expected = max(found, key=lambda s: (found.count(s), -abs(K[0][2] + 0.5 - s[1] / 2) - abs(K[1][2] + 0.5 - s[0] / 2)))
+    for kind, shape in shapes.items():
+        if shape != expected:
+            raise DataError(path(kind), f"size {_wh(shape)} differs from this frame's other images and its K "
+                                        f"({_wh(expected)})")
+    first = next(iter(shapes))
+    problem = intrinsics_problem(K, expected) or meta_size_problem(info.meta, expected)
+    if problem:
+        raise DataError(path(first), problem)
+    if images.get("label") is not None:
+        problem = label_problem(images["label"], info.num_classes)
+        if problem:
+            raise DataError(path("label"), problem)
+    return images

@@ -38,5 +38,7 @@ def ensure_default_dataset(progress: bool = True) -> Path:
     if progress:
         print(f"generating the default dataset in {out} (first use only)", flush=True)
     sim_worlds.generate(out, workers=min(2, os.cpu_count() or 1), progress=progress, **DEFAULT_SETTINGS)
-    marker.write_text(json.dumps(DEFAULT_SETTINGS))
+    from caml_seg.data.format import write_bytes_atomic
+
+    write_bytes_atomic(marker, json.dumps(DEFAULT_SETTINGS).encode())
     return out

@@ -459,11 +459,17 @@ class DatasetWriter:
 
 
 class DatasetReader:
-    """Reads a dataset, rejecting what the contract forbids with an error naming the file."""
+    """Reads a dataset, rejecting what the contract forbids with an error naming the file.
 
-    def __init__(self, root: str | Path):
+    ``skip_bad``: a frames.jsonl line that is not valid is left out (and kept in ``skipped`` as
+    the DataError it would have raised) instead of failing the whole sequence.
+    """
+
+    def __init__(self, root: str | Path, skip_bad: bool = False):
         self.root = Path(root)
         self.info = load_info(self.root)
+        self.skip_bad = skip_bad
+        self.skipped: list[DataError] = []
         self._frames: dict[str, list[dict]] = {}
 
     @property
@@ -489,10 +495,15 @@ class DatasetReader:
             try:
                 obj = json.loads(line)
             except json.JSONDecodeError as exc:
-                raise DataError(path, f"line {lineno} is not valid JSON ({exc.msg})") from None
-            problems = validate_frame(obj, names)
-            if problems:
-                raise DataError(path, f"line {lineno}: " + "; ".join(problems))
+                error = DataError(path, f"line {lineno} is not valid JSON ({exc.msg})")
+            else:
+                problems = validate_frame(obj, names)
+                error = DataError(path, f"line {lineno}: " + "; ".join(problems)) if problems else None
+            if error is not None:
+                if not self.skip_bad:
+                    raise error
+                self.skipped.append(error)
+                continue
             frames.append(obj)
         self._frames[sequence] = frames
         return frames

@@ -19,6 +19,17 @@ and labels with nearest neighbour so that no depth or class is invented at edges
 
 With a :class:`FrameCache` attached, decoded and resized images are kept in memory (uint8 RGB,
 uint16 depth, uint8 labels at the training size) and later epochs only normalise and collate.
+
+Bad data (a corrupt PNG, images that do not fit each other or K, labels outside the class
+table, a robot listed at a frame with its files gone; see :func:`caml_seg.data.check.read_agent`)
+raises a :class:`DataError` naming the file. With a :class:`SkipLog` (``--skip-bad``) the frame is
+skipped instead and counted: a frames.jsonl line that is not valid is left out when the dataset
+is built, a frame that fails while :meth:`SegmentationDataset.fill_cache` decodes is dropped from
+the dataset, and one that fails later becomes a :class:`BadFrame` that :func:`collate` leaves out
+of its batch and carries in ``batch["skipped"]``, so that the process consuming the loader counts
+it (:func:`take_skips`) whichever DataLoader worker read it. In a worker a bad frame always
+travels that way, so that the consumer raises it as the DataError it is (a worker's exception
+would reach the main process as a RuntimeError holding a traceback).
 """
 
 from __future__ import annotations
@@ -27,14 +38,16 @@ import os
 import threading
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, get_worker_info
 
+from caml_seg.data.check import read_agent
 from caml_seg.data.format import IGNORE_INDEX, MODALITIES, ROLES, DatasetReader, mm_to_depth
-from caml_seg.errors import UsageError
+from caml_seg.errors import DataError, UsageError
 
 RGB_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 RGB_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -76,8 +89,57 @@ def resolve_roles(reader: DatasetReader, names_or_roles: Sequence[str]) -> list[
     return roles
 
 
+class BadFrame(NamedTuple):
+    """A frame whose files are bad, in place of its sample (see the module docstring)."""
+
+    key: tuple  # the frame: (root, sequence, index)
+    path: str
+    message: str
+
+
+class SkipLog:
+    """Frames skipped for bad data (``--skip-bad``): each frame once, with the first reason,
+    however many epochs, datasets or loader workers met it."""
+
+    def __init__(self):
+        self.frames: dict = {}  # key → (path, message)
+
+    def add(self, key, path, message: str) -> None:
+        self.frames.setdefault(key, (str(path), message))
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __contains__(self, key) -> bool:
+        return key in self.frames
+
+    def report(self, limit: int = 5) -> str:
+        """``skipped N frames: <file>: <why>`` with the first ``limit`` listed, one a line."""
+        if not self.frames:
+            return "skipped no frames"
+        n = len(self.frames)
+        lines = [f"skipped {n} frame{'s' if n != 1 else ''} with bad data (--skip-bad):"]
+        lines += [f"  {path}: {message}" for path, message in list(self.frames.values())[:limit]]
+        if n > limit:
+            lines.append(f"  ... and {n - limit} more")
+        return "\n".join(lines)
+
+
+def take_skips(batch: dict, skips: SkipLog | None) -> bool:
+    """Count the frames :func:`collate` left out of ``batch`` into ``skips`` (without a SkipLog,
+    raise the first as its DataError); True when the batch still holds frames."""
+    for bad in batch.get("skipped", ()):
+        if skips is None:
+            raise DataError(bad.path, bad.message)
+        skips.add(bad.key, bad.path, bad.message)
+    return batch["label"] is not None
+
+
 class SegmentationDataset(Dataset):
-    """Frames of one or more sequences as model-ready samples (see module docstring)."""
+    """Frames of one or more sequences as model-ready samples (see module docstring).
+
+    ``skips``: a :class:`SkipLog` turns bad frames into counted skips; None (default) raises.
+    """
 
     def __init__(
         self,
@@ -89,10 +151,12 @@ class SegmentationDataset(Dataset):
         labeled_only: bool = True,
         clean: bool = False,
         cache: FrameCache | None = None,
+        skips: SkipLog | None = None,
     ):
         self.cache = cache
         self.cached = False  # True once fill_cache() has decoded every frame (loaders then need no workers)
-        self.reader = DatasetReader(root)
+        self.skips = skips
+        self.reader = DatasetReader(root, skip_bad=skips is not None)
         self.root = self.reader.root
         info = self.reader.info
         self.size = int(size)
@@ -123,6 +187,8 @@ class SegmentationDataset(Dataset):
                 ):
                     continue
                 self.items.append((seq, frame))
+        for exc in self.reader.skipped:  # frames.jsonl lines that are not valid (skip_bad only)
+            skips.add((str(exc.path), exc.message), exc.path, exc.message)
         cv2.setNumThreads(1)  # DataLoader workers parallelise; cv2's own threads would oversubscribe
 
     @property
@@ -136,36 +202,54 @@ class SegmentationDataset(Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def frame_key(self, i: int) -> tuple:
+        """What identifies frame ``i`` in a :class:`SkipLog`."""
+        seq, frame = self.items[i]
+        return str(self.root), seq, int(frame["index"])
+
     def raw(self, i: int) -> dict:
-        """Frame ``i`` decoded and resized, before normalisation: ``{(role, modality): uint8 RGB
-        (S,S,3) | uint16 depth in mm (S,S) | None, "label": uint8 (S,S) | None}``. Served from
-        the :class:`FrameCache` when one is attached."""
+        """Frame ``i`` decoded, checked and resized, before normalisation: ``{(role, modality):
+        uint8 RGB (S,S,3) | uint16 depth in mm (S,S) | None, "label": uint8 (S,S) | None}``.
+        Served from the :class:`FrameCache` when one is attached; bad files raise DataError."""
         seq, frame = self.items[i]
         out = {}
+        label = None
         for role in self.roles:
             agent = self.agent_of_role[role]
+            kinds = (*self.modalities, "label") if agent == self.ego else self.modalities
+            images = {} if agent is None else self._images(seq, frame, agent, kinds)
             for m in self.modalities:
-                out[role, m] = None if agent is None else self._image(seq, frame, agent, m)
-        out["label"] = self._image(seq, frame, self.ego, "label")
+                out[role, m] = images.get(m)
+            label = images.get("label", label)
+        if self.ego not in self.agent_of_role.values():
+            label = self._images(seq, frame, self.ego, ("label",))["label"]
+        out["label"] = label
         return out
 
-    def _image(self, seq: str, frame: dict, agent: str, kind: str) -> np.ndarray | None:
-        clean = self.clean and kind != "label"
-        key = (str(self.root), seq, int(frame["index"]), agent, kind, clean, self.size)
-        if self.cache is not None:
-            hit = self.cache.get(key)
-            if hit is not FrameCache.MISS:
-                return hit
-        img = self.reader.load(seq, frame, agent, kind, clean=clean)
-        if img is not None:
-            img = np.ascontiguousarray(resize(img, self.size, "rgb" if kind == "rgb" else "label"))
-        if self.cache is not None:
-            self.cache.put(key, img)
-        return img
+    def _images(self, seq: str, frame: dict, agent: str, kinds: Sequence[str]) -> dict:
+        """``{kind: image | None}`` of one agent at one frame, from the cache or read (and checked
+        together, see :func:`~caml_seg.data.check.read_agent`) and resized."""
+        keys = {k: (str(self.root), seq, int(frame["index"]), agent, k, self.clean and k != "label", self.size)
+                for k in kinds}
+        out = {k: FrameCache.MISS if self.cache is None else self.cache.get(key) for k, key in keys.items()}
+        missing = [k for k, img in out.items() if img is FrameCache.MISS]
+        if missing:
+            for k, img in read_agent(self.reader, seq, frame, agent, missing, clean=self.clean).items():
+                if img is not None:
+                    img = np.ascontiguousarray(resize(img, self.size, "rgb" if k == "rgb" else "label"))
+                if self.cache is not None:
+                    self.cache.put(keys[k], img)
+                out[k] = img
+        return out
 
-    def __getitem__(self, i: int) -> dict:
+    def __getitem__(self, i: int) -> dict | BadFrame:
         seq, frame = self.items[i]
-        raw = self.raw(i)
+        try:
+            raw = self.raw(i)
+        except DataError as exc:
+            if self.skips is None and get_worker_info() is None:
+                raise
+            return BadFrame(self.frame_key(i), str(exc.path), exc.message)
         s = self.size
         inputs: dict[str, dict[str, torch.Tensor]] = {}
         present: dict[str, dict[str, torch.Tensor]] = {}
@@ -197,7 +281,10 @@ class SegmentationDataset(Dataset):
 
     def fill_cache(self, threads: int | None = None) -> float:
         """Decode every frame into the attached cache (threads in parallel: PNG decoding and
-        resizing release the GIL); returns the seconds it took. Frames already cached are free."""
+        resizing release the GIL); returns the seconds it took. Frames already cached are free.
+
+        A bad frame raises its DataError, or with a :class:`SkipLog` is counted there and
+        dropped from the dataset."""
         import time
         from concurrent.futures import ThreadPoolExecutor
 
@@ -205,9 +292,23 @@ class SegmentationDataset(Dataset):
             raise ValueError("no FrameCache attached to this dataset")
         t0 = time.perf_counter()
         threads = threads or os.cpu_count() or 1
+
+        def decode(i: int) -> DataError | None:
+            try:
+                self.raw(i)
+            except DataError as exc:
+                if self.skips is None:
+                    raise
+                return exc
+            return None
+
         with ThreadPoolExecutor(threads) as pool:
-            for _ in pool.map(self.raw, range(len(self)), chunksize=8):
-                pass
+            errors = list(pool.map(decode, range(len(self)), chunksize=8))
+        bad = {i for i, exc in enumerate(errors) if exc is not None}
+        for i in sorted(bad):
+            self.skips.add(self.frame_key(i), errors[i].path, errors[i].message)
+        if bad:
+            self.items = [item for i, item in enumerate(self.items) if i not in bad]
         return time.perf_counter() - t0
 
 
@@ -248,10 +349,18 @@ class FrameCache:
         return len(self._items)
 
 
-def collate(samples: Sequence[dict]) -> dict:
-    """Stack samples into a batch of the same structure (tensors gain a leading batch axis)."""
+def collate(samples: Sequence[dict | BadFrame]) -> dict:
+    """Stack samples into a batch of the same structure (tensors gain a leading batch axis).
+
+    :class:`BadFrame` s are left out and listed in ``batch["skipped"]`` (see :func:`take_skips`);
+    when every sample is bad the batch holds only that list (``label`` is None)."""
     if not samples:
         raise ValueError("cannot collate an empty list of samples")
+    skipped = [s for s in samples if isinstance(s, BadFrame)]
+    samples = [s for s in samples if not isinstance(s, BadFrame)]
+    if not samples:
+        return {"inputs": {}, "present": {}, "label": None, "meta": {"sequence": [], "index": torch.zeros(0, dtype=torch.long)},
+                "skipped": skipped}
     first = samples[0]
     return {
         "inputs": {
@@ -267,4 +376,5 @@ def collate(samples: Sequence[dict]) -> dict:
             "sequence": [s["meta"]["sequence"] for s in samples],
             "index": torch.tensor([s["meta"]["index"] for s in samples]),
         },
+        "skipped": skipped,
     }

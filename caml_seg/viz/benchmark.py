@@ -16,7 +16,6 @@ and streams it the way ``caml-seg predict --rerun save:PATH`` does. Reported per
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -193,7 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  recording size       {r['rrd_bytes_per_frame'] / 1e6:8.2f} MB/frame")
     print(f"  (medians per frame; 1-min load average at the end {r['load_average']:.1f})")
     if args.json:
-        Path(args.json).write_text(json.dumps(r, indent=1) + "\n")
+        from caml_seg.data.format import write_json_atomic
+
+        write_json_atomic(Path(args.json), r)
     return 0
 
 

@@ -35,6 +35,9 @@ def add_frame_args(p: argparse.ArgumentParser) -> None:
                    help="back-project every P-th depth pixel per axis into the 3D scene; 0 = no points; "
                         "default auto: the smallest step that keeps each cloud under 10k points")
     p.add_argument("--strips", metavar="DIR", help="also write each frame's overlays as a PNG strip with a legend")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip frames with bad files (corrupt PNG, wrong size, labels outside the class table, ...) "
+                        "and report them at the end, instead of stopping at the first")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -91,13 +94,15 @@ def run_stream(args, *, dataset: str, models=(), size: int | None = None, device
     from tqdm import tqdm
 
     from caml_seg.data.format import DatasetReader
+    from caml_seg.data.torch_dataset import SkipLog
     from caml_seg.viz.blueprint import APP_ID, default_blueprint
     from caml_seg.viz.frames import count_frames, select_sequences
     from caml_seg.viz.sinks import Sink, parse_target
     from caml_seg.viz.stream import stream
 
     check_counts(args)
-    reader = DatasetReader(dataset)
+    skips = SkipLog() if getattr(args, "skip_bad", False) else None
+    reader = DatasetReader(dataset, skip_bad=skips is not None)
     sequences = select_sequences(reader, args.sequences)
     total = count_frames(reader, sequences, args.every, args.max_frames)
     target = parse_target(args.rerun) if args.rerun else None
@@ -117,10 +122,10 @@ def run_stream(args, *, dataset: str, models=(), size: int | None = None, device
         with tqdm(total=total, unit="frame", desc=title, disable=args.quiet or None, file=sys.stderr) as bar:
             stats = stream(rec, reader, sequences, size=size, every=args.every, max_frames=args.max_frames,
                            models=models, device=device, strips_dir=args.strips, point_stride=args.point_stride,
-                           progress=bar.update)
+                           progress=bar.update, skips=skips)
     except BaseException:
         if sink is not None:
-            sink.close(wait=False)
+            sink.close(wait=False, complete=False)
         raise
     per = 1000.0 / max(stats.frames, 1)
     say(f"{stats.frames} frame(s) from {stats.sequences} sequence(s): load {stats.load_s * per:.1f} ms/frame"
@@ -132,6 +137,10 @@ def run_stream(args, *, dataset: str, models=(), size: int | None = None, device
         print(f"{name}: mIoU {shown} over {stats.labeled} labelled frame(s)")
     if args.strips:
         say(f"strips: {args.strips}")
+    if skips is not None:
+        for exc in reader.skipped:  # frames.jsonl lines that are not valid
+            skips.add((str(exc.path), exc.message), exc.path, exc.message)
+        say(f"caml-seg {title}: {skips.report()}")
     if sink is not None:
         sink.close(wait=target.kind == "serve" and not args.no_wait)
     return 0

@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from caml_seg.data.check import read_agent
 from caml_seg.data.format import MODALITIES, ROLES, DatasetReader, mm_to_depth
 from caml_seg.data.torch_dataset import normalize_rgb, resize
-from caml_seg.errors import UsageError
+from caml_seg.errors import DataError, UsageError
 
 
 @dataclass
@@ -71,7 +72,7 @@ def scale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, 
 def load_agent(reader: DatasetReader, sequence: str, frame: dict, name: str, role: str,
                size: int | None) -> AgentFrame:
     entry = frame["agents"][name]
-    images = {kind: reader.load(sequence, frame, name, kind) for kind in ("rgb", "depth", "label")}
+    images = read_agent(reader, sequence, frame, name, ("rgb", "depth", "label"))
     K = np.asarray(entry["K"], dtype=np.float64)
     if size is not None:
         native = next((img for img in images.values() if img is not None), None)
@@ -99,8 +100,11 @@ def count_frames(reader: DatasetReader, sequences: Sequence[str], every: int = 1
 
 
 def iter_frames(reader: DatasetReader, sequences: Sequence[str], size: int | None = None, every: int = 1,
-                max_frames: int | None = None) -> Iterator[Frame]:
-    """Frames of ``sequences`` in order, every ``every``-th, at most ``max_frames`` in all."""
+                max_frames: int | None = None, skips=None) -> Iterator[Frame]:
+    """Frames of ``sequences`` in order, every ``every``-th, at most ``max_frames`` in all.
+
+    A frame with bad files raises its DataError, or with ``skips`` (a
+    :class:`~caml_seg.data.torch_dataset.SkipLog`) is counted there and left out."""
     if every < 1:
         raise UsageError(f"--every must be at least 1, got {every}")
     if size is not None and size < 8:
@@ -111,8 +115,14 @@ def iter_frames(reader: DatasetReader, sequences: Sequence[str], size: int | Non
         for frame in reader.frames(seq)[::every]:
             if max_frames is not None and n >= max_frames:
                 return
-            agents = {role_of[name]: load_agent(reader, seq, frame, name, role_of[name], size)
-                      for name in frame["agents"]}
+            try:
+                agents = {role_of[name]: load_agent(reader, seq, frame, name, role_of[name], size)
+                          for name in frame["agents"]}
+            except DataError as exc:
+                if skips is None:
+                    raise
+                skips.add((str(reader.root), seq, int(frame["index"])), exc.path, exc.message)
+                continue
             yield Frame(sequence=seq, index=int(frame["index"]), time=float(frame["time"]), agents=agents)
             n += 1
 

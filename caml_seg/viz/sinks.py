@@ -130,8 +130,11 @@ class Sink:
                  web_port: int = 9090, memory_limit: str = "1GiB", log=print):
         self.target, self.rec, self.log = target, rec, log
         self.server: RerunServer | None = None
+        self.partial: Path | None = None
         if target.kind == "save":
-            rec.save(target.path, default_blueprint=blueprint)
+            # written under a temporary name and renamed on close, so that PATH is always complete
+            self.partial = target.path.with_name(f".{target.path.name}.tmp{os.getpid()}")
+            rec.save(self.partial, default_blueprint=blueprint)
         elif target.kind == "serve":
             self.server = RerunServer(bind, grpc_port, web_port, memory_limit)
             rec.connect_grpc(self.server.grpc_url, default_blueprint=blueprint)
@@ -145,7 +148,8 @@ class Sink:
         else:
             raise UsageError(f"unknown rerun target {target.kind!r}")
 
-    def close(self, wait: bool = False) -> None:
+    def close(self, wait: bool = False, complete: bool = True) -> None:
+        """Flush and disconnect; a saved recording moves to its path only when ``complete``."""
         try:
             self.rec.flush()
             if self.server is not None and wait:
@@ -155,8 +159,12 @@ class Sink:
         finally:
             if self.server is not None:
                 self.server.stop()
-        if self.target.kind == "save":
-            self.log(f"rerun: wrote {self.target.path}")
+        if self.partial is not None:
+            if complete:
+                os.replace(self.partial, self.target.path)
+                self.log(f"rerun: wrote {self.target.path}")
+            else:
+                self.partial.unlink(missing_ok=True)
 
     def _serve_until_interrupted(self) -> None:
         # SIGTERM (a batch system, `kill`) ends the wait like Ctrl-C, so the server is stopped too

@@ -156,10 +156,11 @@ def strip_tiles(frame: Frame, lut: np.ndarray, preds: dict, errors: dict, mious:
 def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | None = None, every: int = 1,
            max_frames: int | None = None, models: Sequence[NamedModel] = (), device="cpu",
            strips_dir: str | Path | None = None, point_stride: int | None = None,
-           progress: Callable[[int], None] | None = None) -> StreamStats:
+           progress: Callable[[int], None] | None = None, skips=None) -> StreamStats:
     """Log ``sequences`` of ``reader`` into ``rec``; with ``models``, their predictions too
     (then ``size`` is required: the side the models run at). ``rec=None`` logs nothing (for
-    ``--strips`` alone)."""
+    ``--strips`` alone). ``skips``: a SkipLog that counts frames with bad files instead of raising
+    (see :func:`~caml_seg.viz.frames.iter_frames`)."""
     import torch
 
     from caml_seg.metrics import ConfusionMatrix
@@ -180,7 +181,7 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
 
     current, seq_start, offset, last = None, 0.0, 0.0, 0.0
     last_shown: list[str] = []  # entities logged at the previous frame: cleared if absent now
-    frames = iter_frames(reader, sequences, size=size, every=every, max_frames=max_frames)
+    frames = iter_frames(reader, sequences, size=size, every=every, max_frames=max_frames, skips=skips)
     while True:
         t0 = time.perf_counter()
         frame = next(frames, None)
