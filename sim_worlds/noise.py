@@ -102,7 +102,15 @@ def _blur_kernel(sigma: float, length: float, angle: float) -> np.ndarray | None
         import cv2
 
         k = cv2.GaussianBlur(k, (2 * r + 1, 2 * r + 1), sigma)
-    return k / k.sum()
+    k /= k.sum()
+    # Trim border rows and columns pairwise (the centre stays the anchor) while they hold less than
+    # 1e-6 of the weight: they change no pixel by more than 255e-6 DN, and filter2D's cost grows
+    # with the kernel's area (7×7 instead of 9×9 for a short motion blur).
+    while k.shape[0] > 1 and k[0].sum() + k[-1].sum() < 1e-6:
+        k = k[1:-1]
+    while k.shape[1] > 1 and k[:, 0].sum() + k[:, -1].sum() < 1e-6:
+        k = k[:, 1:-1]
+    return np.ascontiguousarray(k / k.sum())
 
 
 @dataclass
