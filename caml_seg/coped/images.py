@@ -47,19 +47,26 @@ class CorruptImage(Exception):
 _IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
 
+def _bytes_view(data: bytes | memoryview | np.ndarray) -> memoryview:
+    """A flat byte view of ``data`` without copying it (rosbags hands ``uint8[]`` fields over as numpy
+    views of the raw message)."""
+    mv = memoryview(data)
+    return mv if mv.format == "B" and mv.ndim == 1 else mv.cast("B")
+
+
 def decode_color(data: bytes | memoryview | np.ndarray) -> np.ndarray:
     """RGB uint8 (H, W, 3) of a JPEG or PNG colour payload; CorruptImage if it is not complete."""
-    buf = data if isinstance(data, bytes) else bytes(data)
-    if buf[:2] == JPEG_SOI:
+    buf = _bytes_view(data)
+    head = bytes(buf[:8])
+    if head[:2] == JPEG_SOI:
         # libjpeg returns a grey-padded image for a truncated file: the end marker is the check.
-        if JPEG_EOI not in buf[-8:]:
+        if JPEG_EOI not in bytes(buf[-8:]):
             raise CorruptImage("JPEG is truncated (no end-of-image marker)")
-    elif buf[:8] == PNG_SIGNATURE:
+    elif head == PNG_SIGNATURE:
         png_info(buf)
     else:
-        raise CorruptImage(f"neither JPEG nor PNG (starts with {buf[:4].hex() or 'nothing'})")
-    arr = np.frombuffer(buf, np.uint8)
-    img = cv2.imdecode(arr, _IMREAD_RGB if _IMREAD_RGB is not None else cv2.IMREAD_COLOR)
+        raise CorruptImage(f"neither JPEG nor PNG (starts with {head[:4].hex() or 'nothing'})")
+    img = cv2.imdecode(np.frombuffer(buf, np.uint8), _IMREAD_RGB if _IMREAD_RGB is not None else cv2.IMREAD_COLOR)
     if img is None:
         raise CorruptImage("image data does not decode")
     return img if _IMREAD_RGB is not None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -92,11 +99,12 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
 # --------------------------------------------------------------------------- PNG structure
 
 
-def png_info(data: bytes) -> tuple[int, int, int, int, int]:
+def png_info(data: bytes | memoryview) -> tuple[int, int, int, int, int]:
     """``(width, height, bit_depth, colour_type, end)`` of a PNG after checking every chunk's CRC and
     that it has an IEND chunk, which ends at byte ``end``; CorruptImage otherwise. Cheaper than decoding, and catches truncation and
-    bit errors, which is what a damaged bag message shows."""
-    if data[:8] != PNG_SIGNATURE:
+    bit errors, which is what a damaged bag message shows. Reads ``data`` in place (no copies)."""
+    data = _bytes_view(data)
+    if bytes(data[:8]) != PNG_SIGNATURE:
         raise CorruptImage("not a PNG (bad signature)")
     pos, n = 8, len(data)
     ihdr = None
@@ -122,9 +130,11 @@ def png_info(data: bytes) -> tuple[int, int, int, int, int]:
 # --------------------------------------------------------------------------- depth
 
 
-def depth_png(fmt: str, data: bytes | memoryview | np.ndarray) -> tuple[bytes, int, int]:
-    """``(png, width, height)``: a uint16 millimetre PNG for the dataset from a depth message."""
-    buf = data if isinstance(data, bytes) else bytes(data)
+def depth_png(fmt: str, data: bytes | memoryview | np.ndarray) -> tuple[bytes | memoryview, int, int]:
+    """``(png, width, height)``: a uint16 millimetre PNG for the dataset from a depth message. For a
+    16-bit PNG in millimetres (the usual case) ``png`` is a view into ``data``: the message's own PNG,
+    checked but neither decoded nor copied."""
+    buf = _bytes_view(data)
     encoding = fmt.split(";")[0].strip().lower()
     if "compresseddepth" in fmt.lower():
         if len(buf) < DEPTH_HEADER.size + 8:
@@ -141,7 +151,7 @@ def depth_png(fmt: str, data: bytes | memoryview | np.ndarray) -> tuple[bytes, i
     return png[:end], width, height
 
 
-def _inverse_depth_to_mm(png: bytes, quant_a: float, quant_b: float) -> tuple[bytes, int, int]:
+def _inverse_depth_to_mm(png: bytes | memoryview, quant_a: float, quant_b: float) -> tuple[bytes, int, int]:
     png_info(png)
     inv = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
     if inv is None or inv.dtype != np.uint16 or inv.ndim != 2:
