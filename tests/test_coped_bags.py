@@ -287,6 +287,18 @@ def test_labels_by_index_and_stamp(imported):
     assert (s["labelled"], s["labels_on_dropped"]) == (3, 1)
 
 
+def test_worker_processes_write_what_the_main_process_writes(imported, tmp_path):
+    out, _, root = imported  # written by 2 worker processes
+    inline = tmp_path / "inline"
+    assert run_import(root / "bags", inline, "--labels", str(root / "labels"), "--aerial-to-ground", "1,2,3,0,0,0,1",
+                      "--workers", "0") == 0
+    files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file() and p.name != "dataset.json")
+    assert files == sorted(p.relative_to(inline) for p in inline.rglob("*") if p.is_file() and p.name != "dataset.json")
+    assert not [p for p in out.rglob(".*")]  # no temporary files left behind
+    for rel in files:
+        assert (out / rel).read_bytes() == (inline / rel).read_bytes(), rel
+
+
 def test_rerun_resumes_without_rewriting(imported, tmp_path):
     out, _, root = imported
     before = (out / "NYUARPL" / "frames.jsonl").read_bytes()
@@ -310,10 +322,11 @@ def test_stride_and_clock_offset(tmp_path):
     assert abs(frames[1]["agents"]["race1"]["stamp"] - (COLOUR_T[4] / 1e9 + AERIAL_DT[4] + 1000)) < 1e-6
 
 
-def test_corrupt_messages_are_counted_skips(tmp_path, capsys):
+@pytest.mark.parametrize("workers", ["0", "2"])  # in the main process, and in worker processes
+def test_corrupt_messages_are_counted_skips(tmp_path, capsys, workers):
     bags = make_bags(tmp_path / "bags", corrupt=True)
     rc = main(["import-coped", "--bags", str(bags), "--ground", "wanda", "--aerial", "race1",
-               "--out", str(tmp_path / "ds"), "--workers", "0"])
+               "--out", str(tmp_path / "ds"), "--workers", workers])
     assert rc == 0
     out = capsys.readouterr()
     frames = DatasetReader(tmp_path / "ds").frames("NYUARPL")

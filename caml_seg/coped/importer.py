@@ -7,7 +7,7 @@ Two streaming passes over the bags, so that memory stays flat whatever their siz
 2. **plan**: pairing by nearest stamp with :func:`caml_seg.data.pairing.pair_by_stamp` (ground colour ↔
    depth, ground ↔ aerial), poses interpolated to the image stamps, labels matched to frames.
 3. **write**: the bags are streamed again; each planned frame's messages are handed to a pool of
-   threads that decode, check and encode its images and write them atomically, and the frame's
+   worker processes that decode, check and encode its images and write them atomically, and the frame's
    ``frames.jsonl`` line is appended through :class:`DatasetWriter` in index order once its images
    exist. A rerun resumes after the last complete frame.
 
@@ -18,6 +18,7 @@ bags (bags in start-time order), so dropped frames leave gaps and labels can nam
 from __future__ import annotations
 
 import os
+import pickle
 import struct
 import sys
 import time
@@ -41,7 +42,7 @@ from caml_seg.coped.labels import (
     load_class_map,
     match_labels,
 )
-from caml_seg.data.format import IGNORE_INDEX, DatasetWriter, image_path, read_png, write_bytes_atomic
+from caml_seg.data.format import IGNORE_INDEX, DatasetWriter, image_path, read_png
 from caml_seg.data.pairing import pair_by_stamp
 from caml_seg.errors import DataError, UsageError
 
@@ -267,7 +268,7 @@ def scan_sequence(name: str, folder: Path, ground_bags: list[BagInfo], aerial_ba
             aerial.append(header_stamp_ns(raw))
             if aerial_size is None:
                 try:
-                    img = decode_color(bytes(deserialize(raw, "sensor_msgs/msg/CompressedImage").data))
+                    img = decode_color(deserialize(raw, "sensor_msgs/msg/CompressedImage").data)
                     aerial_size = (img.shape[1], img.shape[0])
                 except CorruptImage:
                     pass
@@ -398,7 +399,10 @@ def attach_labels(plans: list[FramePlan], scan: SequenceScan, folder: Path | Non
 
 @dataclass
 class FrameJob:
-    plan: FramePlan
+    """What a worker needs for one frame: its file stem, its label file, and the raw messages."""
+
+    index: int
+    label: Path | None
     colour_raw: bytes
     depth_raw: bytes
     aerial_raw: bytes | None
@@ -408,6 +412,7 @@ class FrameJob:
 class FrameOutcome:
     dropped: str | None = None  # why the frame was not written
     aerial_dropped: str | None = None
+    error: tuple[str, str] | None = None  # a DataError (path, message), re-raised by the main process
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -422,30 +427,56 @@ class _Inline:
             fut.set_exception(exc)
         return fut
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         return None
 
 
-class _SequenceWriter:
-    """Turns FrameJobs into image files (in worker threads) and frames.jsonl lines (in order)."""
+def write_file_atomic(path: Path, data: bytes | memoryview) -> None:
+    """``data`` to ``path`` through a temporary sibling and a rename, as
+    :func:`caml_seg.data.format.write_bytes_atomic` does (same temporary name, so a rerun's
+    DatasetWriter removes leftovers), with one open, write, close and rename: the folder must exist."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o666)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    except BaseException:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    os.close(fd)
+    os.replace(tmp, path)
 
-    def __init__(self, writer: DatasetWriter, seq: str, ground: str, aerial: str, K_ground: np.ndarray,
+
+class _SequenceWriter:
+    """Turns FrameJobs into image files (in worker processes) and frames.jsonl lines (in order).
+
+    Holds only plain, picklable settings, so that a worker process can have one."""
+
+    def __init__(self, root: Path, seq: str, ground: str, aerial: str, K_ground: np.ndarray,
                  size: tuple[int, int], K_aerial: np.ndarray, aerial_size: tuple[int, int],
                  num_classes: int, encoder: str):
-        self.writer, self.seq, self.ground, self.aerial = writer, seq, ground, aerial
+        self.root, self.seq, self.ground, self.aerial = Path(root), seq, ground, aerial
         self.K_ground, self.size, self.K_aerial, self.aerial_size = K_ground, size, K_aerial, aerial_size
         self.num_classes, self.encoder = num_classes, encoder
-        self.root = writer.root
+
+    def make_folders(self, labels: bool) -> None:
+        kinds = [(self.ground, "rgb"), (self.ground, "depth"), (self.aerial, "rgb")] + [(self.ground, "label")] * labels
+        for agent, kind in kinds:
+            image_path(self.root, self.seq, agent, kind, "x").parent.mkdir(parents=True, exist_ok=True)
 
     def process(self, job: FrameJob) -> FrameOutcome:
+        try:
+            return self._process(job)
+        except DataError as exc:  # a bad label file: bad input, reported by the main process
+            return FrameOutcome(error=(str(exc.path), exc.message))
+
+    def _process(self, job: FrameJob) -> FrameOutcome:
         out = FrameOutcome()
         tm = out.timings
         t0 = time.perf_counter()
-        plan = job.plan
-        file = f"{plan.index:06d}"
+        file = f"{job.index:06d}"
         try:
             colour = decode_color(deserialize(job.colour_raw, "sensor_msgs/msg/CompressedImage").data)
         except CorruptImage as exc:
@@ -453,7 +484,7 @@ class _SequenceWriter:
             return out
         try:
             dmsg = deserialize(job.depth_raw, "sensor_msgs/msg/CompressedImage")
-            depth, dw, dh = depth_png(dmsg.format, dmsg.data)
+            depth, dw, dh = depth_png(dmsg.format, dmsg.data)  # the message's PNG itself, checked
         except CorruptImage as exc:
             out.dropped = f"corrupt_depth:{exc}"
             return out
@@ -472,19 +503,19 @@ class _SequenceWriter:
                 out.aerial_dropped = str(exc)
                 aerial = None
         label = None
-        if plan.label is not None:
-            label = self._label(plan.label)
+        if job.label is not None:
+            label = self._label(job.label)
         t1 = time.perf_counter()
         rgb_png = encode_rgb_png(colour, self.encoder)
         aerial_png = encode_rgb_png(aerial, self.encoder) if aerial is not None else None
         t2 = time.perf_counter()
         g, a = self.ground, self.aerial
-        write_bytes_atomic(image_path(self.root, self.seq, g, "rgb", file), rgb_png)
-        write_bytes_atomic(image_path(self.root, self.seq, g, "depth", file), depth)
+        write_file_atomic(image_path(self.root, self.seq, g, "rgb", file), rgb_png)
+        write_file_atomic(image_path(self.root, self.seq, g, "depth", file), depth)
         if label is not None:
-            write_bytes_atomic(image_path(self.root, self.seq, g, "label", file), label)
+            write_file_atomic(image_path(self.root, self.seq, g, "label", file), label)
         if aerial_png is not None:
-            write_bytes_atomic(image_path(self.root, self.seq, a, "rgb", file), aerial_png)
+            write_file_atomic(image_path(self.root, self.seq, a, "rgb", file), aerial_png)
         t3 = time.perf_counter()
         tm.update(decode=t1 - t0, encode=t2 - t1, write=t3 - t2)
         return out
@@ -506,6 +537,199 @@ class _SequenceWriter:
             agents[self.aerial] = {"stamp": plan.aerial_ns / 1e9, "file": file, "K": self.K_aerial,
                                    "T_world_cam": plan.T_aerial}
         return agents
+
+
+class _Done:
+    """A finished job, as a Future would hand it over."""
+
+    def __init__(self, outcome: FrameOutcome):
+        self.outcome = outcome
+
+    def result(self) -> FrameOutcome:
+        return self.outcome
+
+
+class _ForkPool:
+    """Worker processes, forked from this one, that run :meth:`_SequenceWriter.process` on the frames.
+
+    Processes rather than threads: fpng holds the GIL while it encodes, and so does much of the
+    per-frame Python, so two threads mostly take turns. The raw messages go to a worker through
+    memory shared with it (one copy in, none out: the depth PNG is written straight from there); a
+    pipe per worker carries a 40-byte job header one way and the small pickled outcome the other.
+    Job ``k`` goes to worker ``k mod N`` and sits in slot ``k mod slots``; the caller takes the results
+    in job order and keeps fewer than ``slots`` jobs in flight, so a slot is free again by the time it
+    comes round. A job larger than a slot travels through the pipe instead."""
+
+    HEADER = struct.Struct("<qiiqqq")  # index, slot (-1: payload follows), label bytes, colour, depth, aerial (-1: none)
+    LENGTH = struct.Struct("<I")
+
+    def __init__(self, workers: int, sw: _SequenceWriter, slots: int, slot_bytes: int = 4 << 20):
+        import mmap
+        import multiprocessing
+
+        self.slots, self.slot_bytes = slots, slot_bytes
+        self.shm = mmap.mmap(-1, slots * slot_bytes)  # MAP_SHARED | MAP_ANONYMOUS: shared with the children
+        self.sent = self.received = 0
+        pipes = [(os.pipe(), os.pipe()) for _ in range(workers)]
+        every = [fd for (a, b), (c, d) in pipes for fd in (a, b, c, d)]
+        ctx = multiprocessing.get_context("fork")
+        self.procs, self.job_w, self.result_r = [], [], []
+        try:
+            for (job_r, job_w), (res_r, res_w) in pipes:
+                others = [fd for fd in every if fd not in (job_r, res_w)]
+                proc = ctx.Process(target=_fork_worker, args=(sw, self.shm, slot_bytes, job_r, res_w, others),
+                                   name="import-coped worker", daemon=True)
+                proc.start()
+                self.procs.append(proc)
+        finally:
+            for (job_r, job_w), (res_r, res_w) in pipes:
+                os.close(job_r)
+                os.close(res_w)
+                self.job_w.append(job_w)
+                self.result_r.append(res_r)
+
+    def submit(self, fn, job: FrameJob) -> _Done | _Pending:  # ``fn`` is sw.process, run by the worker
+        k = self.sent
+        parts = [job.colour_raw, job.depth_raw] + ([job.aerial_raw] if job.aerial_raw is not None else [])
+        size = sum(len(x) for x in parts)
+        label = os.fsencode(job.label) if job.label is not None else b""
+        slot = k % self.slots if size <= self.slot_bytes else -1
+        header = self.HEADER.pack(job.index, slot, len(label), len(job.colour_raw), len(job.depth_raw),
+                                  len(job.aerial_raw) if job.aerial_raw is not None else -1)
+        if slot >= 0:
+            pos = slot * self.slot_bytes
+            for x in parts:
+                self.shm[pos : pos + len(x)] = x
+                pos += len(x)
+            _write_all(self.job_w[k % len(self.procs)], [header, label])
+        else:
+            _write_all(self.job_w[k % len(self.procs)], [header, label, *parts])
+        self.sent += 1
+        return _Pending(self, k)
+
+    def result(self, k: int) -> FrameOutcome:
+        if k != self.received:
+            raise RuntimeError(f"results are taken in job order: asked for {k}, next is {self.received}")
+        w = k % len(self.procs)
+        head = _read_exact(self.result_r[w], self.LENGTH.size)
+        if len(head) < self.LENGTH.size:
+            self.procs[w].join(timeout=5)
+            raise RuntimeError(f"import worker {w} died (exit code {self.procs[w].exitcode})")
+        msg = pickle.loads(_read_exact(self.result_r[w], self.LENGTH.unpack(head)[0]))
+        self.received += 1
+        if isinstance(msg, str):  # a bug in the worker: its traceback
+            raise RuntimeError(f"import worker {w} failed:\n{msg}")
+        return msg
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Workers see the end of their job pipe, finish the job at hand and exit."""
+        for fd in self.job_w:
+            os.close(fd)
+        self.job_w = []
+        for proc in self.procs:
+            proc.join(timeout=30)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()
+        for fd in self.result_r:
+            os.close(fd)
+        self.result_r = []
+        self.shm.close()
+
+
+class _Pending:
+    def __init__(self, pool: _ForkPool, k: int):
+        self.pool, self.k = pool, k
+
+    def result(self) -> FrameOutcome:
+        return self.pool.result(self.k)
+
+
+def _write_all(fd: int, parts: list) -> None:
+    views = [memoryview(x).cast("B") for x in parts if len(x)]
+    while views:
+        n = os.writev(fd, views)
+        while views and n >= len(views[0]):
+            n -= len(views[0])
+            views.pop(0)
+        if n:
+            views[0] = views[0][n:]
+
+
+def _read_exact(fd: int, n: int) -> bytes:
+    """``n`` bytes, or fewer at the end of the pipe."""
+    chunks, got = [], 0
+    while got < n:
+        chunk = os.read(fd, n - got)
+        if not chunk:
+            break
+        chunks.append(chunk)
+        got += len(chunk)
+    return b"".join(chunks)
+
+
+def _keep_freed_memory() -> None:
+    """Have glibc's malloc keep the memory a frame frees for the next frame. By default it hands the
+    decoded images (0.9 MB each) and encoder buffers back to the kernel after each frame and takes
+    fresh zeroed pages for the next one: page faults that cost about as much as one JPEG decode per
+    frame. The worker's heap stays at its per-frame peak (a few MB) instead. No-op off glibc."""
+    import ctypes
+    import ctypes.util
+
+    if os.environ.get("CAML_COPED_MALLOC") == "default":
+        return
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    mallopt(M_MMAP_THRESHOLD, 32 << 20)  # blocks up to 32 MB come from the heap, not their own mmap
+    mallopt(M_TRIM_THRESHOLD, 256 << 20)  # and the heap is not trimmed below 256 MB of free space
+
+
+def _fork_worker(sw: _SequenceWriter, shm, slot_bytes: int, job_r: int, res_w: int, others: list[int]) -> None:
+    import signal
+    import traceback
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and closes the pipes
+    _keep_freed_memory()
+    for fd in others:  # other workers' pipe ends: without them a worker sees EOF when the parent goes
+        os.close(fd)
+    view = memoryview(shm)
+    head_size = _ForkPool.HEADER.size
+    while True:
+        head = _read_exact(job_r, head_size)
+        if len(head) < head_size:
+            break
+        index, slot, n_label, nc, nd, na = _ForkPool.HEADER.unpack(head)
+        try:
+            label = Path(os.fsdecode(_read_exact(job_r, n_label))) if n_label else None
+            if slot >= 0:
+                pos = slot * slot_bytes
+                colour, depth = view[pos : pos + nc], view[pos + nc : pos + nc + nd]
+                aerial = view[pos + nc + nd : pos + nc + nd + na] if na >= 0 else None
+            else:
+                colour, depth = _read_exact(job_r, nc), _read_exact(job_r, nd)
+                aerial = _read_exact(job_r, na) if na >= 0 else None
+            msg = sw.process(FrameJob(index, label, colour, depth, aerial))
+            del colour, depth, aerial
+        except Exception:
+            msg = traceback.format_exc()
+        body = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
+        _write_all(res_w, [_ForkPool.LENGTH.pack(len(body)), body])
+    os.close(res_w)
+    os.close(job_r)
+
+
+def _pool(workers: int, sw: _SequenceWriter, slots: int):
+    """Worker processes where the OS can fork (forked, a worker starts in milliseconds with the modules
+    already imported); elsewhere threads."""
+    import multiprocessing
+
+    if "fork" in multiprocessing.get_all_start_methods():
+        return _ForkPool(workers, sw, slots)
+    return ThreadPoolExecutor(workers)
 
 
 class _Fetcher:
@@ -680,8 +904,9 @@ def _write_sequence(writer: DatasetWriter, scan: SequenceScan, plans: list[Frame
     from tqdm import tqdm
 
     done = writer.done_indices(scan.name)
-    sw = _SequenceWriter(writer, scan.name, opts.ground, opts.aerial, scan.K, scan.size,
+    sw = _SequenceWriter(writer.root, scan.name, opts.ground, opts.aerial, scan.K, scan.size,
                          np.asarray(intrinsics["K"]), tuple(intrinsics["size"]), num_classes, opts.png_encoder)
+    sw.make_folders(labels=any(p.label is not None for p in plans))
     g_needed = {(topics.ground_color, p.colour_pos) for p in plans} | {(topics.ground_depth, p.depth_pos) for p in plans}
     a_needed = {(topics.aerial_color, p.aerial_pos) for p in plans if p.aerial_pos is not None}
     g = _Fetcher(iter_messages(scan.ground_bags, [topics.ground_color, topics.ground_depth]), g_needed, scan.folder)
@@ -693,6 +918,8 @@ def _write_sequence(writer: DatasetWriter, scan: SequenceScan, plans: list[Frame
 
     def finish(plan: FramePlan, fut: Future) -> None:
         outcome: FrameOutcome = fut.result()
+        if outcome.error:
+            raise DataError(*outcome.error)
         for k, v in outcome.timings.items():
             timings[k] = timings.get(k, 0.0) + v
         if outcome.dropped:
@@ -714,10 +941,12 @@ def _write_sequence(writer: DatasetWriter, scan: SequenceScan, plans: list[Frame
                 _check_depth_units(writer, scan.name, opts.ground, plan, s)
         bar.update(1)
 
-    executor = ThreadPoolExecutor(workers) if workers else _Inline()
+    todo = sum(p.index not in done for p in plans)
+    in_flight = 2 * max(workers, 1)
+    pool = _pool(workers, sw, slots=in_flight + 1) if workers and todo else _Inline()
     try:
-        with executor as pool, tqdm(total=len(plans), desc=f"importing {scan.name}", unit="frame",
-                                    disable=not opts.progress, file=sys.stderr) as bar:
+        with tqdm(total=len(plans), desc=f"importing {scan.name}", unit="frame", disable=not opts.progress,
+                  file=sys.stderr) as bar:
             for plan in plans:
                 t0 = time.perf_counter()
                 colour_raw = g.get(topics.ground_color, plan.colour_pos)
@@ -729,12 +958,14 @@ def _write_sequence(writer: DatasetWriter, scan: SequenceScan, plans: list[Frame
                     s.aerial_written += plan.aerial_pos is not None
                     bar.update(1)
                     continue
-                pending.append((plan, pool.submit(sw.process, FrameJob(plan, colour_raw, depth_raw, aerial_raw))))
-                while len(pending) > 2 * max(workers, 1):
+                job = FrameJob(plan.index, plan.label, colour_raw, depth_raw, aerial_raw)
+                pending.append((plan, pool.submit(sw.process, job)))
+                while len(pending) > in_flight:
                     finish(*pending.popleft())
             while pending:
                 finish(*pending.popleft())
     finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # after an error: drop the frames not yet started
         g.stream.close()
         a.stream.close()
     timings["read"] = timings.get("read", 0.0) + t_read
