@@ -1,6 +1,7 @@
 """Import benchmark: a ~1 GB pair of CoPeD-style bags at 640×480, imported by ``caml-seg import-coped``
-in a child process whose peak RSS (``resource.getrusage(RUSAGE_CHILDREN)``) and paired frames per
-second are reported. Figures: docs/coped.md.
+in a child process; reported are paired frames per second, CPU per frame, and peak memory: of the
+largest single process (``resource.getrusage(RUSAGE_CHILDREN).ru_maxrss``) and of the import's whole
+process tree (its worker processes included), sampled from /proc. Figures: docs/coped.md.
 
     python -m caml_seg.coped.benchmark [--gb 1.0] [--dir /tmp/coped-bench] [--workers N] [--json FILE]
 
@@ -20,6 +21,7 @@ import resource
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -137,6 +139,57 @@ def write_bench_bags(out: Path, gigabytes: float, seed: int = 0) -> tuple[list[P
     return paths, n
 
 
+def _tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (Linux /proc)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    todo += [int(c) for c in f.read().split()]
+        except OSError:  # gone, or no /proc
+            pass
+    return out
+
+
+def _rollup(pid: int) -> tuple[int, int]:
+    """(RSS, PSS) of one process in KiB; (0, 0) once it is gone."""
+    rss = pss = 0
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Rss:"):
+                    rss = int(line.split()[1])
+                elif line.startswith("Pss:"):
+                    pss = int(line.split()[1])
+    except OSError:
+        pass
+    return rss, pss
+
+
+class TreeMemory(threading.Thread):
+    """Samples the summed RSS and PSS of a process and its descendants every ``interval`` seconds and
+    keeps the peaks (KiB). RSS counts pages that forked workers share with their parent once per
+    process, so its sum is an upper bound; PSS splits shared pages between the processes."""
+
+    def __init__(self, pid: int, interval: float = 0.1):
+        super().__init__(daemon=True)
+        self.pid, self.interval = pid, interval
+        self.peak_rss = self.peak_pss = self.max_procs = 0
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            procs = _tree(self.pid)
+            mem = [_rollup(p) for p in procs]
+            self.peak_rss = max(self.peak_rss, sum(r for r, _ in mem))
+            self.peak_pss = max(self.peak_pss, sum(p for _, p in mem))
+            self.max_procs = max(self.max_procs, sum(r > 0 for r, _ in mem))
+            self.stop.wait(self.interval)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--gb", type=float, default=1.0, help="total size of the bag pair (default: 1.0)")
@@ -168,13 +221,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.png_encoder:
         cmd += ["--png-encoder", args.png_encoder]
     t1 = time.perf_counter()
-    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    sampler = TreeMemory(child.pid)
+    sampler.start()
+    stdout, _ = child.communicate()
     wall = time.perf_counter() - t1
-    if proc.returncode != 0:
-        print(proc.stdout)
-        return proc.returncode
-    usage = resource.getrusage(resource.RUSAGE_CHILDREN)  # the import is this process's only child
-    rss_mb = usage.ru_maxrss / 1024  # KiB on Linux
+    sampler.stop.set()
+    sampler.join()
+    if child.returncode != 0:
+        print(stdout)
+        return child.returncode
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)  # the import (and its workers, waited for by it)
+    rss_mb = usage.ru_maxrss / 1024  # KiB on Linux: the largest single process
     cpu_s = usage.ru_utime + usage.ru_stime
     s = json.loads(summary.read_text())
     written = s["frames"]
@@ -185,6 +243,9 @@ def main(argv: list[str] | None = None) -> int:
         "frames_written": written,
         "with_aerial": sum(q["aerial_written"] for q in s["sequences"]),
         "peak_rss_mb": round(rss_mb, 1),
+        "peak_tree_rss_mb": round(sampler.peak_rss / 1024, 1),
+        "peak_tree_pss_mb": round(sampler.peak_pss / 1024, 1),
+        "processes": sampler.max_procs,
         "wall_s": round(wall, 2),
         "scan_s": round(s["scan_s"], 2),
         "write_s": round(s["write_s"], 2),
@@ -199,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         "cpus": os.cpu_count(),
         "png_encoder": args.png_encoder or _encoder(),
     }
-    print(proc.stdout, end="")
+    print(stdout, end="")
     print(json.dumps(figures, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=1) + "\n")
