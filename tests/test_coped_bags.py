@@ -467,3 +467,16 @@ def test_bad_labels(good_bags, tmp_path, capsys):
     (labels / "000000.png").unlink()
     cv2.imwrite(str(labels / "frame_a.png"), np.zeros((H, W), np.uint8))
     _fails(capsys, [*base, "--labels", str(labels), "--out", str(tmp_path / "o3")], "frame_a.png")
+
+
+def test_odometry_parser_matches_rosbags():
+    from caml_seg.coped.images import CorruptImage
+    from caml_seg.coped.importer import deserialize, parse_odometry
+
+    raw = TS.serialize_ros1(odom(at(1.25), (1.5, -2.25, 0.125), 0.7, frame="wanda/odom"), "nav_msgs/msg/Odometry")
+    msg = deserialize(raw, "nav_msgs/msg/Odometry")
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    assert parse_odometry(raw) == (at(1.25), "wanda/odom", "base_link", (p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
+    for cut in (3, 20, len(raw) - 1):  # too short for the message: unreadable, as rosbags finds it
+        with pytest.raises(CorruptImage):
+            parse_odometry(raw[:cut])

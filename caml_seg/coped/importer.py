@@ -17,6 +17,7 @@ bags (bags in start-time order), so dropped frames leave gaps and labels can nam
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 import struct
@@ -65,6 +66,32 @@ def deserialize(raw: bytes, msgtype: str):
         return typestore().deserialize_ros1(raw, msgtype)
     except Exception as exc:  # rosbags raises assorted errors (struct, index, assertion) on bad bytes
         raise CorruptImage(f"message does not deserialize as {msgtype} ({type(exc).__name__})") from None
+
+
+_U32 = struct.Struct("<I")
+_HEADER_START = struct.Struct("<IIII")  # seq, stamp.sec, stamp.nsec, len(frame_id)
+_POSE = struct.Struct("<7d")  # position x y z, orientation x y z w
+#: nav_msgs/Odometry after its two strings: Pose (7 float64), its covariance (36), Twist (6), covariance (36).
+_ODOM_TAIL = 8 * (7 + 36 + 6 + 36)
+
+
+def parse_odometry(raw: bytes) -> tuple[int, str, str, tuple[float, float, float], tuple[float, float, float, float]]:
+    """``(stamp_ns, frame_id, child_frame_id, position, orientation xyzw)`` of a serialized ROS1
+    nav_msgs/Odometry, read in place (what ``deserialize`` gives, ~25x faster); CorruptImage when
+    the bytes are too short for it or its strings are not UTF-8."""
+    try:
+        _, sec, nsec, n = _HEADER_START.unpack_from(raw, 0)
+        pos = _HEADER_START.size + n
+        frame_id = bytes(raw[_HEADER_START.size : pos]).decode()
+        (m,) = _U32.unpack_from(raw, pos)
+        child = bytes(raw[pos + 4 : pos + 4 + m]).decode()
+        pos += 4 + m
+        if len(raw) < pos + _ODOM_TAIL:
+            raise ValueError("short")
+        v = _POSE.unpack_from(raw, pos)
+    except (struct.error, ValueError) as exc:  # UnicodeDecodeError is a ValueError
+        raise CorruptImage(f"message does not deserialize as nav_msgs/msg/Odometry ({type(exc).__name__})") from None
+    return sec * 1_000_000_000 + nsec, frame_id, child, v[:3], v[3:]
 
 
 def header_stamp_ns(raw: bytes) -> int:
@@ -231,18 +258,15 @@ def scan_sequence(name: str, folder: Path, ground_bags: list[BagInfo], aerial_ba
     def odom(topic: str, raw: bytes) -> None:
         nonlocal unreadable_odom
         try:
-            msg = deserialize(raw, "nav_msgs/msg/Odometry")
+            stamp, frame_id, child, p, q = parse_odometry(raw)
         except CorruptImage:
             unreadable_odom += 1
             return
-        p, o = msg.pose.pose.position, msg.pose.pose.orientation
-        q = (o.x, o.y, o.z, o.w)
-        if not np.all(np.isfinite([p.x, p.y, p.z, *q])) or sum(c * c for c in q) < 1e-12:
+        if not all(math.isfinite(c) for c in (*p, *q)) or sum(c * c for c in q) < 1e-12:
             unreadable_odom += 1
             return
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        tracks[topic].append((stamp, (p.x, p.y, p.z), q))
-        frames.setdefault(topic, (msg.header.frame_id, msg.child_frame_id))
+        tracks[topic].append((stamp, p, q))
+        frames.setdefault(topic, (frame_id, child))
 
     ground_topics = [topics.ground_color, topics.ground_depth, topics.ground_info, topics.ground_odom]
     for topic, _, raw in iter_messages(ground_bags, ground_topics):
