@@ -263,7 +263,9 @@ def main(argv: list[str] | None = None) -> int:
     print(stdout, end="")
     print(json.dumps(figures, indent=1))
     if args.json:
-        Path(args.json).write_text(json.dumps(figures, indent=1) + "\n")
+        from caml_seg.data.format import write_json_atomic
+
+        write_json_atomic(Path(args.json), figures)
     return 0
 
 
