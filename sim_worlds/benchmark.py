@@ -8,8 +8,10 @@ figure is total frames over wall time, scene construction excluded. The two meas
 alternate ``--rounds`` times in the same worker processes (a barrier keeps the workers in the
 same phase), and each figure is the median over the rounds; the ratio is the median of the
 rounds' own ratios, so that a load change on a shared machine between a ceiling and its
-end-to-end run moves it less. CPU milliseconds per frame (per process, all its threads) are
-printed too: unlike frames per second they hardly depend on what else the machine runs.
+end-to-end run moves it less. CPU milliseconds per frame (per process, all its threads) and
+their ratio are printed too: they depend much less than frames per second on what else the
+machine runs (with nothing else running, both ratios come close; under load the CPU one is the
+steadier).
 """
 
 from __future__ import annotations
@@ -62,7 +64,8 @@ def measure(world: str, size: int, frames: int, workers: int, rounds: int = 3) -
     return {"world": world, "size": size, "workers": workers, "frames": frames, "rounds": rows,
             "end_to_end_fps": round(med["end_to_end_fps"], 1), "render_only_fps": round(med["render_only_fps"], 1),
             "ratio": round(med["ratio"], 3), "render_only_cpu_ms": round(med["render_only_cpu_ms"], 2),
-            "end_to_end_cpu_ms": round(med["end_to_end_cpu_ms"], 2)}
+            "end_to_end_cpu_ms": round(med["end_to_end_cpu_ms"], 2),
+            "cpu_ratio": round(med["render_only_cpu_ms"] / med["end_to_end_cpu_ms"], 3)}
 
 
 def main(argv=None) -> int:
@@ -81,7 +84,8 @@ def main(argv=None) -> int:
         rounds = " ".join(f"{100 * x['ratio']:.0f}%" for x in r["rounds"])
         print(f"{world:8s} {a.size}²  end-to-end {r['end_to_end_fps']:6.1f} frames/s   render-only {r['render_only_fps']:6.1f}"
               f" frames/s   ratio {100 * r['ratio']:.0f}% (rounds {rounds})   CPU/frame {r['end_to_end_cpu_ms']:.1f} vs"
-              f" {r['render_only_cpu_ms']:.1f} ms  ({a.workers} workers, {a.frames} frames each, median of {a.rounds})",
+              f" {r['render_only_cpu_ms']:.1f} ms = {100 * r['cpu_ratio']:.0f}%  ({a.workers} workers, {a.frames} frames"
+              f" each, median of {a.rounds})",
               flush=True)
     if a.json:
         from pathlib import Path
