@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import random
 import shutil
+import signal
 import sys
 import time
 from importlib import resources
@@ -25,6 +27,7 @@ from pathlib import Path
 
 import yaml
 
+from caml_seg import distributed
 from caml_seg.errors import DataError, UsageError
 from caml_seg.input_subsets import drop_inputs
 
@@ -217,31 +220,43 @@ def stage_needs(variant: str, stage: str, student_depth: bool = False) -> tuple[
     return roles, mods
 
 
-def make_loader(ds, cfg: dict, shuffle: bool, device, generator=None):
+def make_loader(ds, cfg: dict, shuffle: bool, device, shard: bool = False):
+    """A DataLoader over ``ds``, batches of ``cfg["batch_size"]`` (per process).
+
+    Training (``shuffle``) draws a new order every epoch: call ``loader.sampler.set_epoch(epoch)``
+    first; the order of epoch e is ``randperm(len(ds))`` under the seed ``seed·1000 + e``.
+    ``shard``: in a process group (:mod:`caml_seg.distributed`) this process takes its part of the
+    data — in training every world-th frame of that order (torch's DistributedSampler, which pads
+    the order to a multiple of the world size so that every process makes as many steps); in
+    evaluation every world-th *batch* of the single-process batching, so that each batch, and so
+    each prediction, is exactly the one a single process computes: confusion matrices summed over
+    the processes equal the single-process one, count for count.
+    """
     import torch
-    from torch.utils.data import DataLoader, RandomSampler
+    from torch.utils.data import BatchSampler, DataLoader, DistributedSampler, SequentialSampler
 
     from caml_seg.data.torch_dataset import collate
 
+    rank, world = (distributed.rank(), distributed.world_size()) if shard else (0, 1)
+    batch = cfg["batch_size"]
     # a dataset already decoded into its FrameCache is served from memory by the training
     # process itself: a worker would only add a copy through shared memory and take a core
     workers = 0 if getattr(ds, "cached", False) else cfg["workers"]
-    sampler = RandomSampler(ds, generator=generator) if shuffle else None
-    return DataLoader(
-        ds,
-        batch_size=cfg["batch_size"],
-        sampler=sampler,
-        shuffle=False,
+    common = dict(
         num_workers=workers,
         collate_fn=collate,
         pin_memory=device.type == "cuda",
-        drop_last=shuffle and len(ds) > cfg["batch_size"],
         persistent_workers=workers > 0,
         prefetch_factor=4 if workers > 0 else None,
         worker_init_fn=_worker_init if workers > 0 else None,
         multiprocessing_context="fork" if workers > 0 and sys.platform == "linux" else None,
         generator=torch.Generator().manual_seed(cfg["seed"]) if workers > 0 else None,
     )
+    if shuffle:
+        sampler = DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=True, seed=cfg["seed"] * 1000)
+        return DataLoader(ds, batch_size=batch, sampler=sampler, drop_last=len(sampler) > batch, **common)
+    batches = list(BatchSampler(SequentialSampler(ds), batch, drop_last=False))[rank::world]
+    return DataLoader(ds, batch_sampler=batches, **common)
 
 
 CLASS_WEIGHTS = ("none", "median_freq", "inv_sqrt")
@@ -361,12 +376,52 @@ def select_device(name: str):
 
 
 def seed_everything(seed: int) -> None:
+    """Seed Python's, NumPy's and torch's global generators (torch's on every device)."""
     import numpy as np
     import torch
 
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+#: the random streams of a stage. Each one is seeded afresh from (seed, stage, epoch, stream,
+#: rank) when it is used, so that what an epoch draws depends on nothing drawn before it: a resumed
+#: run draws exactly what the uninterrupted one did. (The frame order, seed·1000 + epoch, is the
+#: DistributedSampler's own; see make_loader.)
+STREAMS = ("init", "global", "inputs", "augment")
+
+
+def stream_seed(seed: int, stage: str, epoch: int, stream: str, rank: int = 0) -> int:
+    """The seed of ``stream`` (see STREAMS) in ``epoch`` of ``stage`` on process ``rank``."""
+    import numpy as np
+
+    key = [seed % 2**64, ("teacher", "student").index(stage), epoch, STREAMS.index(stream), rank]
+    return int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0])
+
+
+def _test_kill(point: str) -> None:
+    """Test hook (tests/test_resume.py): SIGKILL this process when it reaches ``point`` and the
+    environment variable CAML_SEG_TEST_KILL names it. Points: ``<stage>:step:<n>`` (after the
+    n-th optimisation step of the stage in this process), ``<stage>:epoch:<e>:before-last``
+    (best checkpoint of epoch e written, last not yet) and ``<stage>:epoch:<e>:before-metrics``
+    (last checkpoint written, metrics line not yet)."""
+    if os.environ.get("CAML_SEG_TEST_KILL") == point:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _test_dump(stage: Stage, epoch: int, matrix) -> None:
+    """Test hook (tests/test_ddp.py): with CAML_SEG_TEST_DUMP=DIR every process writes its weights
+    (and steps so far) and the validation confusion matrix (summed over the processes) of each epoch to
+    ``DIR/<stage>-<epoch>-rank<r>.pt``."""
+    folder = os.environ.get("CAML_SEG_TEST_DUMP")
+    if not folder:
+        return
+    import torch
+
+    torch.save({"state_dict": stage.model.state_dict(), "confusion": matrix.clone(), "steps": stage.steps,
+                "world_size": distributed.world_size()},
+               Path(folder) / f"{stage.name}-{epoch}-rank{distributed.rank()}.pt")
 
 
 def default_run_dir(variant: str) -> Path:
@@ -379,13 +434,29 @@ def _append_jsonl(path: Path, obj: dict) -> None:
         f.flush()
 
 
-def _trim_metrics(path: Path, keep) -> None:
-    """Drop metric lines of epochs the checkpoints do not hold (after an interrupted run)."""
-    if not path.exists():
-        return
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    kept = [ln for ln in lines if keep(json.loads(ln))]
-    path.write_text("".join(ln + "\n" for ln in kept))
+def _resume_metrics(run_dir: Path, stages: list[str], path: Path) -> None:
+    """Make ``metrics.jsonl`` hold one line per epoch the last checkpoints hold, no more, no
+    fewer: drop the lines of epochs an interrupted run did not checkpoint, and put back the line
+    of a checkpointed epoch whose line the kill prevented (from the checkpoint; its
+    ``checkpoint_s`` is then null). Also removes the temporary files of an interrupted write."""
+    import torch
+
+    for tmp in run_dir.glob(".*.tmp*"):
+        tmp.unlink()
+    last = {}
+    for st in stages:
+        p = run_dir / f"{st}_last.pt"
+        if p.exists():  # mmap: the header without reading the weights
+            last[st] = torch.load(p, map_location="cpu", weights_only=True, mmap=True)
+    rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()] if path.exists() else []
+    rows = [r for r in rows if r.get("epoch", 0) <= (last[r["stage"]]["epoch"] if r.get("stage") in last else 0)]
+    for st, ckpt in last.items():
+        line = ckpt.get("metrics")
+        if line and not any(r.get("stage") == st and r.get("epoch") == line["epoch"] for r in rows):
+            rows.append(line)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    tmp.replace(path)
 
 
 def _write_yaml_atomic(path: Path, obj: dict) -> None:
@@ -418,6 +489,7 @@ class Stage:
         self.epochs = stage_epochs(cfg, name)
         self.teacher = teacher
         self.class_weight = None  # (C,) tensor from class_weights(), or None: every pixel weighs 1
+        seed_everything(stream_seed(cfg["seed"], name, 0, "init"))  # the same initial weights in every process
         custom = name == "student" and cfg["student_depth"]
         self.model = build_model(
             cfg["variant"], name, len(classes), decoder=cfg["decoder"], heads=cfg["heads"],
@@ -427,17 +499,27 @@ class Stage:
         self.channels_last = device.type == "cuda" and cfg["channels_last"]
         if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
+        # self.model is the bare model (checkpoints, evaluation); self.net what the training step
+        # calls: the model itself, or under torchrun its DistributedDataParallel wrapper, which
+        # averages the gradients over the processes. Unused parameters are looked for because an
+        # input absent from a whole batch (agent/input dropout, a robot missing) skips its encoder.
+        self.net = self.model
+        if distributed.world_size() > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.net = DistributedDataParallel(self.model, device_ids=[device.index] if device.type == "cuda" else None,
+                                               find_unused_parameters=True)
         self.optimizer = make_adam(self.model.parameters(), cfg)
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=max(1, self.epochs),
                                                                     eta_min=cfg["min_lr"])
         self.amp = device.type == "cuda" and cfg["amp"]
         self.amp_dtype = torch.bfloat16 if self.amp and torch.cuda.is_bf16_supported() else torch.float16
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp and self.amp_dtype == torch.float16)
-        self.sample_gen = torch.Generator()
         self.dropout_gen = torch.Generator()
         self.augment_gen = torch.Generator()
-        self.train_loader = make_loader(train_ds, cfg, shuffle=True, device=device, generator=self.sample_gen)
-        self.val_loader = make_loader(val_ds, cfg, shuffle=False, device=device)
+        self.train_loader = make_loader(train_ds, cfg, shuffle=True, device=device, shard=True)
+        self.val_loader = make_loader(val_ds, cfg, shuffle=False, device=device, shard=True)
+        self.steps = 0  # optimisation steps in this process (the test hook's clock)
         self.start_epoch = 0
         self.best = -math.inf
         self.last_path = run_dir / f"{name}_last.pt"
@@ -445,7 +527,7 @@ class Stage:
 
     # checkpoints --------------------------------------------------------------------------
 
-    def checkpoint(self, epoch: int, val_miou: float, full: bool) -> dict:
+    def checkpoint(self, epoch: int, val_miou: float, full: bool, metrics: dict | None = None) -> dict:
         ckpt = {
             "build": dict(self.model.build_args),
             "inputs": [list(x) for x in self.model.inputs],
@@ -461,6 +543,8 @@ class Stage:
             ckpt["optimizer"] = self.optimizer.state_dict()
             ckpt["scheduler"] = self.scheduler.state_dict()
             ckpt["scaler"] = self.scaler.state_dict()
+            # the epoch's metrics line, for a run killed after this file and before metrics.jsonl
+            ckpt["metrics"] = metrics
         return ckpt
 
     def try_resume(self) -> bool:
@@ -492,7 +576,7 @@ class Stage:
         if self.name == "student":
             present = drop_inputs(present, self.model.inputs, self.cfg["input_dropout"], self.dropout_gen)
         with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp):
-            logits = self.model(batch["inputs"], present)
+            logits = self.net(batch["inputs"], present)
             if self.teacher is None:
                 return cross_entropy(logits, batch["label"], weight=self.class_weight)
             with torch.no_grad():
@@ -510,15 +594,22 @@ class Stage:
         self.scaler.scale(loss).backward()
         self.scaler.step(self.optimizer)
         self.scaler.update()
+        self.steps += 1
+        _test_kill(f"{self.name}:step:{self.steps}")
         return float(loss.detach()), int(batch["label"].shape[0])
 
     def train_epoch(self, epoch: int) -> dict:
+        import torch
         from tqdm import tqdm
 
         self.model.train()
-        self.sample_gen.manual_seed(self.cfg["seed"] * 1000 + epoch)
-        self.dropout_gen.manual_seed(self.cfg["seed"] * 1000 + epoch + 7)
-        self.augment_gen.manual_seed(self.cfg["seed"] * 1000 + epoch + 13)
+        # every random stream of the epoch from (seed, stage, epoch, rank) only (see STREAMS); the
+        # global generators feed the decoder's Dropout2d
+        seed, rank = self.cfg["seed"], distributed.rank()
+        self.train_loader.sampler.set_epoch(epoch)
+        seed_everything(stream_seed(seed, self.name, epoch, "global", rank))
+        self.dropout_gen.manual_seed(stream_seed(seed, self.name, epoch, "inputs", rank))
+        self.augment_gen.manual_seed(stream_seed(seed, self.name, epoch, "augment", rank))
         total, frames, t0 = 0.0, 0, time.perf_counter()
         bar = tqdm(self.train_loader, desc=f"{self.name} {epoch + 1}/{self.epochs}", unit="batch",
                    disable=not self.cfg["progress"], leave=False, dynamic_ncols=True, file=sys.stderr)
@@ -528,32 +619,43 @@ class Stage:
             frames += n
             bar.set_postfix(loss=f"{total / frames:.3f}", fps=f"{frames / (time.perf_counter() - t0):.1f}")
         bar.close()
+        distributed.broadcast_buffers(self.model)
+        sums = distributed.all_reduce_sum(torch.tensor([total, frames], dtype=torch.float64), self.device)
+        total, frames = float(sums[0]), int(sums[1])
         self.scheduler.step()
         dt = time.perf_counter() - t0
         return {"train_loss": total / max(frames, 1), "frames_per_s": frames / dt if dt > 0 else 0.0, "train_s": dt}
 
     def fit(self, metrics_path: Path) -> None:
-        from caml_seg.evaluate import evaluate_model
         from caml_seg.models.checkpoint import save_checkpoint
 
         for epoch in range(self.start_epoch, self.epochs):
             lr = self.optimizer.param_groups[0]["lr"]
             stats = self.train_epoch(epoch)
             t0 = time.perf_counter()
-            val = evaluate_model(self.model, self.val_loader, len(self.classes), self.device,
-                                 channels_last=self.channels_last, amp=self.amp, progress=False)
+            cm = confusion(self.model, self.val_loader, len(self.classes), self.device,
+                           channels_last=self.channels_last, amp=self.amp)
+            val = cm.compute()
             val_s = time.perf_counter() - t0
             miou = val["miou"]
             improved = not math.isnan(miou) and miou > self.best
             if improved:
                 self.best = miou
-            # best first, then last: a kill in between resumes from the previous last (safe)
-            if improved or not self.best_path.exists():
-                save_checkpoint(self.checkpoint(epoch + 1, miou, full=False), self.best_path)
-            save_checkpoint(self.checkpoint(epoch + 1, miou, full=True), self.last_path)
             line = {"stage": self.name, "epoch": epoch + 1, "lr": lr, **stats,
                     "val_miou": _num(miou), "val_aacc": _num(val["aacc"]), "val_macc": _num(val["macc"]),
-                    "val_s": val_s, "checkpoint_s": time.perf_counter() - t0 - val_s, "best": improved}
+                    "val_s": val_s, "checkpoint_s": None, "best": improved}
+            _test_dump(self, epoch + 1, cm.matrix)
+            if not distributed.is_main():
+                continue  # the others go on to the next epoch; its first step waits for rank 0
+            # best first, then last, then the metrics line: a kill before the last checkpoint
+            # resumes from the previous one and redoes this epoch exactly; a kill after it finds the
+            # line in the checkpoint (see train)
+            if improved or not self.best_path.exists():
+                save_checkpoint(self.checkpoint(epoch + 1, miou, full=False), self.best_path)
+            _test_kill(f"{self.name}:epoch:{epoch + 1}:before-last")
+            save_checkpoint(self.checkpoint(epoch + 1, miou, full=True, metrics=dict(line)), self.last_path)
+            _test_kill(f"{self.name}:epoch:{epoch + 1}:before-metrics")
+            line["checkpoint_s"] = time.perf_counter() - t0 - val_s
             _append_jsonl(metrics_path, line)
             if self.cfg["progress"]:
                 print(f"{self.name} epoch {epoch + 1}/{self.epochs}: loss {stats['train_loss']:.4f}  "
@@ -561,40 +663,82 @@ class Stage:
                       + ("  (best)" if improved else ""), flush=True)
 
 
+def confusion(model, loader, num_classes: int, device, channels_last: bool = False, amp: bool = False,
+              progress: bool = False):
+    """The :class:`~caml_seg.metrics.ConfusionMatrix` of ``model`` over ``loader``, summed over the
+    processes of a process group (each evaluating its shard, see make_loader's ``shard``)."""
+    import torch
+    from tqdm import tqdm
+
+    from caml_seg.metrics import ConfusionMatrix
+
+    cm = ConfusionMatrix(num_classes)
+    was_training = model.training
+    model.eval()
+    with torch.inference_mode():
+        for batch in tqdm(loader, desc="eval", unit="batch", disable=not progress, leave=False, file=sys.stderr):
+            b = to_device(batch, device, channels_last)
+            with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
+                logits = model(b["inputs"], b["present"])
+            cm.update(logits.argmax(dim=1), b["label"])
+    model.train(was_training)
+    distributed.all_reduce_sum(cm.matrix, device)
+    return cm
+
+
 def _num(x: float):
     return None if x is None or math.isnan(x) else float(x)
 
 
 def train(cfg: dict, resume: bool = False) -> Path:
-    """Train ``cfg['variant']`` (a resolved config, see :func:`resolve_config`); returns the run folder."""
-    import torch
+    """Train ``cfg['variant']`` (a resolved config, see :func:`resolve_config`); returns the run folder.
 
-    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset
-    from caml_seg.evaluate import evaluate_model, write_eval
-    from caml_seg.metrics import format_table
-    from caml_seg.models import load_checkpoint, stages_of
+    Started by ``torchrun --nproc_per_node N``, the N processes train one model together
+    (DistributedDataParallel; ``batch_size`` is per process) and rank 0 writes the run folder.
+    """
+    import torch
 
     if cfg["threads"]:
         torch.set_num_threads(int(cfg["threads"]))
-    device = select_device(cfg["device"])
-    run_dir = Path(cfg["out"]) if cfg["out"] else default_run_dir(cfg["variant"])
+    with distributed.process_group(select_device(cfg["device"])) as device:
+        return _train(cfg, resume, device)
+
+
+def _train(cfg: dict, resume: bool, device) -> Path:
+    import torch
+
+    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset
+    from caml_seg.evaluate import write_eval
+    from caml_seg.metrics import format_table
+    from caml_seg.models import load_checkpoint, stages_of
+    from caml_seg.models.checkpoint import check_classes
+
+    main = distributed.is_main()
+    if not main:
+        cfg = dict(cfg, progress=False)  # one process speaks: bars and prints on rank 0 only
+    run_dir = Path(cfg["out"] or distributed.broadcast_object(str(default_run_dir(cfg["variant"]))))
     if run_dir.exists() and any(run_dir.iterdir()) and not resume:
         raise UsageError(f"run folder {run_dir} exists and is not empty: use --resume to continue it, or another --out")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    distributed.barrier()  # every process has looked at the folder before rank 0 writes to it
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
     cfg = dict(cfg, out=str(run_dir))
 
     if cfg["data"] is None:
         from caml_seg.data.default import ensure_default_dataset
 
-        cfg["data"] = str(ensure_default_dataset(progress=cfg["progress"]))
+        if main:
+            cfg["data"] = str(ensure_default_dataset(progress=cfg["progress"]))
+        cfg["data"] = distributed.broadcast_object(cfg["data"])
     data = Path(cfg["data"])
     from caml_seg.data.format import load_info
 
     info = load_info(data)
     split = split_sequences(info.sequences, cfg)
     cfg["run"] = {"split": split, "classes": [c["name"] for c in info.classes], "device": str(device),
-                  "dataset": info.name, "torch": str(torch.__version__)}
-    _write_yaml_atomic(run_dir / "config.yaml", cfg)
+                  "dataset": info.name, "torch": str(torch.__version__), "processes": distributed.world_size()}
+    if main:
+        _write_yaml_atomic(run_dir / "config.yaml", cfg)
 
     seed_everything(cfg["seed"])
     metrics_path = run_dir / "metrics.jsonl"
@@ -606,20 +750,14 @@ def train(cfg: dict, resume: bool = False) -> Path:
         teacher, tinfo = load_checkpoint(src, device)
         if tinfo["variant"] != cfg["variant"] or tinfo["stage"] != "teacher":
             raise UsageError(f"{src} is the {tinfo['variant']} {tinfo['stage']}, not a {cfg['variant']} teacher")
-        if tinfo["num_classes"] != info.num_classes:
-            raise UsageError(f"{src} predicts {tinfo['num_classes']} classes, the dataset has {info.num_classes}")
-        if src.resolve() != (run_dir / "teacher.pt").resolve():
+        check_classes(tinfo, info.classes, data)
+        if main and src.resolve() != (run_dir / "teacher.pt").resolve():
             shutil.copyfile(src, run_dir / ".teacher.pt.tmp")
             (run_dir / ".teacher.pt.tmp").replace(run_dir / "teacher.pt")
         stages = ["student"]
 
-    if resume:
-        done = {}
-        for st in stages:
-            p = run_dir / f"{st}_last.pt"
-            if p.exists():
-                done[st] = int(torch.load(p, map_location="cpu", weights_only=True)["epoch"])
-        _trim_metrics(metrics_path, lambda r: r.get("epoch", 0) <= done.get(r.get("stage"), 0))
+    if resume and main:
+        _resume_metrics(run_dir, stages, metrics_path)
 
     cache = FrameCache(int(cfg["cache_gb"] * 2**30)) if cfg["cache_gb"] > 0 else None
     for st in stages:
@@ -633,8 +771,10 @@ def train(cfg: dict, resume: bool = False) -> Path:
         cache_into_memory(cache, (train_ds, val_ds), cfg)
         if cfg["class_weights"] != "none" and "class_weights" not in cfg["run"]:
             cfg["run"]["class_weights"] = class_weights(train_ds, cfg["class_weights"], info.num_classes)
-            _write_yaml_atomic(run_dir / "config.yaml", cfg)
+            if main:
+                _write_yaml_atomic(run_dir / "config.yaml", cfg)
         if st == "student" and cfg["variant"] != "fcn" and teacher is None:
+            distributed.barrier()  # rank 0 has written the teacher stage's teacher.pt
             teacher, _ = load_checkpoint(run_dir / "teacher.pt", device)
         stage = Stage(st, cfg, run_dir, train_ds, val_ds, info.classes, device,
                       teacher=teacher if st == "student" else None)
@@ -651,15 +791,18 @@ def train(cfg: dict, resume: bool = False) -> Path:
             continue
         stage.fit(metrics_path)
 
-    # final evaluation of the deployed model on the validation split
+    # final evaluation of the deployed model on the validation split (sharded like validation)
+    distributed.barrier()  # rank 0 has written student.pt
     model, minfo = load_checkpoint(run_dir / "student.pt", device)
     roles = tuple(dict.fromkeys(r for r, _ in minfo["inputs"]))
     mods = tuple(dict.fromkeys(m for _, m in minfo["inputs"]))
     val_ds = SegmentationDataset(data, sequences=split["val"], size=cfg["size"], roles=roles, modalities=mods,
                                  clean=cfg["clean"], cache=cache)
     cache_into_memory(cache, (val_ds,), cfg)
-    result = evaluate_model(model, make_loader(val_ds, cfg, shuffle=False, device=device), minfo["num_classes"],
-                            device, progress=cfg["progress"])
+    result = confusion(model, make_loader(val_ds, cfg, shuffle=False, device=device, shard=True),
+                       minfo["num_classes"], device, progress=cfg["progress"]).compute()
+    if not main:
+        return run_dir
     write_eval(run_dir / "eval.json", result, minfo, agents=list(roles), modalities=list(mods),
                extra={"data": str(data), "split": "val", "sequences": split["val"], "checkpoint": minfo["path"]})
     print(f"\n{cfg['variant']} student on the validation split ({', '.join(split['val'])}), "

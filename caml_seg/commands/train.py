@@ -18,6 +18,12 @@ examples:
   caml-seg train --variant caml --data D --teacher runs/caml/teacher.pt --out runs/caml-s2
   caml-seg train --variant caml --data D --out runs/caml --resume epochs=30
   caml-seg train --variant prefusion --data D --preset paper     # 224², batch 32, 200 epochs (GPU)
+  torchrun --nproc_per_node 4 -m caml_seg train --variant caml --data D --out runs/caml
+
+--resume continues a run from its last checkpoints, even after kill -9: on CPU it ends exactly
+where the uninterrupted run would have. Under torchrun the processes train one model with
+DistributedDataParallel (NCCL on GPUs, gloo on CPU); batch_size is per process, rank 0 writes
+the run folder. See docs/training.md.
 """
 
 

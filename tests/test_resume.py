@@ -1,0 +1,136 @@
+"""``caml-seg train --resume`` after ``kill -9`` ends exactly where the uninterrupted run ends.
+
+A run of ``python -m caml_seg train`` is killed (SIGKILL, by the test hook CAML_SEG_TEST_KILL,
+see caml_seg.train._test_kill) in the middle of teacher epoch 2, resumed and killed in the middle
+of student epoch 2, resumed and killed between the best and the last checkpoint of an epoch,
+resumed and killed between the last checkpoint and its metrics line, and resumed to the end.
+On CPU with a fixed seed its checkpoints (every tensor: weights, buffers, optimiser state),
+metrics.jsonl (timing apart) and eval.json equal those of a run that was never interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+import torch
+import yaml
+
+#: what differs between two identical runs: how long things took
+TIMING = {"train_s", "val_s", "checkpoint_s", "frames_per_s"}
+CHECKPOINTS = ("teacher.pt", "teacher_last.pt", "student.pt", "student_last.pt")
+STEPS_PER_EPOCH = 4  # 16 training frames of the tiny world, batch 4
+
+
+def _args(data, out, *extra):
+    return ["train", "--variant", "aml", "--data", str(data), "--out", str(out), "epochs=3", "size=32",
+            "batch_size=4", "threads=1", "workers=0", "progress=false", *extra]
+
+
+def _run(args, kill=None):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("CAML_SEG_TEST_KILL", None)
+    if kill:
+        env["CAML_SEG_TEST_KILL"] = kill
+    proc = subprocess.run([sys.executable, "-m", "caml_seg", *args], env=env, capture_output=True, text=True,
+                          timeout=900)
+    if kill:
+        assert proc.returncode == -signal.SIGKILL, (kill, proc.returncode, proc.stderr[-3000:])
+    else:
+        assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def _metrics(run):
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def _epoch(path):
+    return torch.load(path, map_location="cpu", weights_only=True, mmap=True)["epoch"]
+
+
+def assert_same(a, b, where="", skip=TIMING):
+    """``a == b`` recursively, tensors by torch.equal (dtype and every value), timing keys apart."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) - skip == set(b) - skip, (where, set(a) ^ set(b))
+        for k in a:
+            if k not in skip:
+                assert_same(a[k], b[k], f"{where}/{k}", skip)
+    elif isinstance(a, (list, tuple)):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]", skip)
+    else:
+        assert a == b, (where, a, b)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("resume") / "uninterrupted"
+    _run(_args(tiny_dataset, out))
+    return out
+
+
+def test_resume_after_kills_in_both_stages_equals_the_uninterrupted_run(uninterrupted, tiny_dataset, tmp_path):
+    ref_lines = _metrics(uninterrupted)
+    # an epoch in which the student improves writes student.pt before student_last.pt
+    improving = [x["epoch"] for x in ref_lines if x["stage"] == "student" and x["best"] and x["epoch"] > 1]
+    assert improving, "the reference student never improves after epoch 1: pick another kill point"
+    out = tmp_path / "killed"
+    args = _args(tiny_dataset, out)
+    resume = ["train", "--out", str(out), "--resume"]
+
+    # 1. kill -9 in the middle of teacher epoch 2
+    _run(args, kill=f"teacher:step:{STEPS_PER_EPOCH + 2}")
+    assert _epoch(out / "teacher_last.pt") == 1 and len(_metrics(out)) == 1
+    # 2. resumed (teacher epochs 2-3), killed in the middle of student epoch 2
+    _run(resume, kill=f"student:step:{STEPS_PER_EPOCH + 2}")
+    assert _epoch(out / "student_last.pt") == 1
+    assert [(x["stage"], x["epoch"]) for x in _metrics(out)] == [("teacher", 1), ("teacher", 2), ("teacher", 3),
+                                                                  ("student", 1)]
+    # 3. resumed, killed after an improving epoch's student.pt and before its student_last.pt
+    e = improving[0]
+    _run(resume, kill=f"student:epoch:{e}:before-last")
+    assert _epoch(out / "student.pt") == e and _epoch(out / "student_last.pt") == e - 1
+    # 4. resumed, killed after the last epoch's student_last.pt and before its metrics line
+    _run(resume, kill="student:epoch:3:before-metrics")
+    assert _epoch(out / "student_last.pt") == 3 and _metrics(out)[-1]["epoch"] == 2
+    assert not (out / "eval.json").exists()
+    # 5. resumed to the end, this time decoding PNGs in a DataLoader worker instead of reading the
+    #    in-memory cache: how frames are loaded makes no difference either
+    _run([*resume, "cache_gb=0", "workers=1"])
+
+    for name in CHECKPOINTS:
+        a = torch.load(uninterrupted / name, map_location="cpu", weights_only=True)
+        b = torch.load(out / name, map_location="cpu", weights_only=True)
+        assert_same(a, b, name)
+    lines = _metrics(out)
+    assert len(lines) == len(ref_lines) == 6
+    assert lines[-1]["checkpoint_s"] is None  # the line put back from student_last.pt
+    for x, y in zip(ref_lines, lines):
+        assert_same(x, y, f"metrics {x['stage']} {x['epoch']}")
+    ref_eval = json.loads((uninterrupted / "eval.json").read_text())
+    got = json.loads((out / "eval.json").read_text())
+    assert got.pop("checkpoint") == str(out / "student.pt")
+    assert ref_eval.pop("checkpoint") == str(uninterrupted / "student.pt")
+    assert got == ref_eval
+    cfg_a, cfg_b = (yaml.safe_load((r / "config.yaml").read_text()) for r in (uninterrupted, out))
+    for key in ("out", "cache_gb", "workers"):
+        cfg_a.pop(key), cfg_b.pop(key)
+    assert cfg_a == cfg_b
+    assert not list(out.glob(".*tmp*"))
+
+
+def test_an_epoch_does_not_depend_on_what_was_drawn_before_it():
+    """The random streams of an epoch are seeded from (seed, stage, epoch, stream, rank) alone."""
+    from caml_seg.train import STREAMS, stream_seed
+
+    seeds = {stream_seed(0, st, e, s, r) for st in ("teacher", "student") for e in range(50) for s in STREAMS
+             for r in range(4)}
+    assert len(seeds) == 2 * 50 * len(STREAMS) * 4  # no two streams share a seed
+    assert stream_seed(3, "student", 7, "augment") == stream_seed(3, "student", 7, "augment", rank=0)
