@@ -10,7 +10,7 @@ pixels at depth discontinuities, outside [min_range, max_range], in random blob 
 scattered dropouts; then millimetre quantisation (``pipeline.depth_mm``, the same values as the
 format's ``depth_to_mm``).
 
-Cost (about 2.4 ms of CPU per 224² frame for both images, was 5 ms): float32 throughout, Gaussian
+Cost (about 2.4 ms of CPU per 224² frame for both images, was 4.5 ms): float32 throughout, Gaussian
 samples by a vectorised Box–Muller transform (``standard_normal``) instead of numpy's ziggurat,
 gain and brightness in one ``cv2.transform``, depth edges by a 3×3 cross dilation/erosion, and one
 uniform field for both edge-band and scattered dropouts.
@@ -70,7 +70,7 @@ def standard_normal(rng: np.random.Generator, shape) -> np.ndarray:
 
     About 4× cheaper than ``rng.standard_normal(dtype=np.float32)`` (numpy's ziggurat) because the
     logarithm, square root, sine and cosine run vectorised; exact apart from the tails beyond
-    5.8 σ (float32 uniforms are multiples of 2⁻²⁴), which hold 7·10⁻⁹ of the mass.
+    5.77 σ (float32 uniforms are multiples of 2⁻²⁴), which hold 8·10⁻⁹ of the mass.
     """
     n = int(np.prod(shape))
     m = (n + 1) // 2
