@@ -299,6 +299,19 @@ def test_worker_processes_write_what_the_main_process_writes(imported, tmp_path)
         assert (out / rel).read_bytes() == (inline / rel).read_bytes(), rel
 
 
+def test_frames_larger_than_a_slot_go_through_the_pipe(imported, tmp_path, monkeypatch):
+    from caml_seg.coped import importer
+
+    out, _, root = imported
+    monkeypatch.setattr(importer, "SLOT_BYTES", 64)  # every frame is larger than that
+    big = tmp_path / "big"
+    assert run_import(root / "bags", big, "--labels", str(root / "labels"), "--aerial-to-ground", "1,2,3,0,0,0,1",
+                      "--workers", "2") == 0
+    for p in out.rglob("*.png"):
+        assert (big / p.relative_to(out)).read_bytes() == p.read_bytes()
+    assert (big / "NYUARPL" / "frames.jsonl").read_bytes() == (out / "NYUARPL" / "frames.jsonl").read_bytes()
+
+
 def test_rerun_resumes_without_rewriting(imported, tmp_path):
     out, _, root = imported
     before = (out / "NYUARPL" / "frames.jsonl").read_bytes()

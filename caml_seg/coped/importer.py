@@ -573,6 +573,10 @@ class _Done:
         return self.outcome
 
 
+#: bytes of shared memory per frame in flight (a frame's raw messages; a larger one goes through the pipe).
+SLOT_BYTES = 4 << 20
+
+
 class _ForkPool:
     """Worker processes, forked from this one, that run :meth:`_SequenceWriter.process` on the frames.
 
@@ -587,10 +591,11 @@ class _ForkPool:
     HEADER = struct.Struct("<qiiqqq")  # index, slot (-1: payload follows), label bytes, colour, depth, aerial (-1: none)
     LENGTH = struct.Struct("<I")
 
-    def __init__(self, workers: int, sw: _SequenceWriter, slots: int, slot_bytes: int = 4 << 20):
+    def __init__(self, workers: int, sw: _SequenceWriter, slots: int, slot_bytes: int | None = None):
         import mmap
         import multiprocessing
 
+        slot_bytes = slot_bytes or SLOT_BYTES
         self.slots, self.slot_bytes = slots, slot_bytes
         self.shm = mmap.mmap(-1, slots * slot_bytes)  # MAP_SHARED | MAP_ANONYMOUS: shared with the children
         self.sent = self.received = 0
