@@ -271,7 +271,12 @@ def class_weights(ds, kind: str, num_classes: int) -> list[float]:
 
     counts = np.zeros(num_classes, np.int64)
     for i in range(len(ds)):
-        label = ds.raw(i)["label"]
+        try:
+            label = ds.raw(i)["label"]
+        except DataError:
+            if ds.skips is None:
+                raise
+            continue  # counted where the loader meets it
         if label is not None:
             counts += np.bincount(label[label < num_classes].ravel(), minlength=num_classes)[:num_classes]
     if counts.sum() == 0:
@@ -602,6 +607,8 @@ class Stage:
         import torch
         from tqdm import tqdm
 
+        from caml_seg.data.torch_dataset import take_skips
+
         self.model.train()
         # every random stream of the epoch from (seed, stage, epoch, rank) only (see STREAMS); the
         # global generators feed the decoder's Dropout2d
@@ -614,6 +621,8 @@ class Stage:
         bar = tqdm(self.train_loader, desc=f"{self.name} {epoch + 1}/{self.epochs}", unit="batch",
                    disable=not self.cfg["progress"], leave=False, dynamic_ncols=True, file=sys.stderr)
         for batch in bar:
+            if not take_skips(batch, getattr(self.train_loader.dataset, "skips", None)):
+                continue
             loss, n = self.step(batch)
             total += loss * n
             frames += n
@@ -670,6 +679,7 @@ def confusion(model, loader, num_classes: int, device, channels_last: bool = Fal
     import torch
     from tqdm import tqdm
 
+    from caml_seg.data.torch_dataset import take_skips
     from caml_seg.metrics import ConfusionMatrix
 
     cm = ConfusionMatrix(num_classes)
@@ -677,6 +687,8 @@ def confusion(model, loader, num_classes: int, device, channels_last: bool = Fal
     model.eval()
     with torch.inference_mode():
         for batch in tqdm(loader, desc="eval", unit="batch", disable=not progress, leave=False, file=sys.stderr):
+            if not take_skips(batch, getattr(loader.dataset, "skips", None)):
+                continue
             b = to_device(batch, device, channels_last)
             with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
                 logits = model(b["inputs"], b["present"])
@@ -707,7 +719,7 @@ def train(cfg: dict, resume: bool = False) -> Path:
 def _train(cfg: dict, resume: bool, device) -> Path:
     import torch
 
-    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset
+    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset, SkipLog
     from caml_seg.evaluate import write_eval
     from caml_seg.metrics import format_table
     from caml_seg.models import load_checkpoint, stages_of
@@ -760,9 +772,10 @@ def _train(cfg: dict, resume: bool, device) -> Path:
         _resume_metrics(run_dir, stages, metrics_path)
 
     cache = FrameCache(int(cfg["cache_gb"] * 2**30)) if cfg["cache_gb"] > 0 else None
+    skips = SkipLog() if cfg["skip_bad"] else None  # every frame skipped for bad data, once
     for st in stages:
         roles, mods = stage_needs(cfg["variant"], st, cfg["student_depth"])
-        common = dict(size=cfg["size"], roles=roles, modalities=mods, clean=cfg["clean"], cache=cache)
+        common = dict(size=cfg["size"], roles=roles, modalities=mods, clean=cfg["clean"], cache=cache, skips=skips)
         train_ds = SegmentationDataset(data, sequences=split["train"], **common)
         val_ds = SegmentationDataset(data, sequences=split["val"], **common)
         if len(train_ds) == 0 or len(val_ds) == 0:
@@ -797,7 +810,7 @@ def _train(cfg: dict, resume: bool, device) -> Path:
     roles = tuple(dict.fromkeys(r for r, _ in minfo["inputs"]))
     mods = tuple(dict.fromkeys(m for _, m in minfo["inputs"]))
     val_ds = SegmentationDataset(data, sequences=split["val"], size=cfg["size"], roles=roles, modalities=mods,
-                                 clean=cfg["clean"], cache=cache)
+                                 clean=cfg["clean"], cache=cache, skips=skips)
     cache_into_memory(cache, (val_ds,), cfg)
     result = confusion(model, make_loader(val_ds, cfg, shuffle=False, device=device, shard=True),
                        minfo["num_classes"], device, progress=cfg["progress"]).compute()
@@ -808,5 +821,7 @@ def _train(cfg: dict, resume: bool, device) -> Path:
     print(f"\n{cfg['variant']} student on the validation split ({', '.join(split['val'])}), "
           f"inputs {', '.join(f'{r}/{m}' for r, m in minfo['inputs'])}:")
     print(format_table(result, [c["name"] for c in minfo["classes"]]))
+    if skips is not None:
+        print(f"caml-seg train: {skips.report()}", file=sys.stderr)
     print(f"run folder: {run_dir}", flush=True)
     return run_dir

@@ -40,6 +40,8 @@ def register(subparsers):
     p.add_argument("--preset", choices=["default", "paper"], default=None,
                    help="default: CPU-sized; paper: 224², batch 32, 200 epochs, Adam 1e-3, cosine")
     p.add_argument("--pretrained", metavar="PATH", help="local torchvision ResNet-18 state dict for the encoders")
+    p.add_argument("--skip-bad", action="store_true", default=None,
+                   help="skip frames with bad files and report them at the end (config key skip_bad)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
     return p
 
@@ -53,7 +55,7 @@ def run(args) -> int:
     from caml_seg.train import resolve_config, train
 
     options = {"variant": args.variant, "data": args.data, "out": args.out, "teacher": args.teacher,
-               "pretrained": args.pretrained}
+               "pretrained": args.pretrained, "skip_bad": args.skip_bad}
     preset = args.preset or "default"
     config_file = args.config
     if args.resume:

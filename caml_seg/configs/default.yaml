@@ -52,3 +52,5 @@ threads: null            # torch CPU threads; null = torch's default
 amp: true                # mixed precision on CUDA (ignored on CPU)
 channels_last: true      # channels_last memory format on CUDA (ignored on CPU)
 progress: true           # progress bars
+skip_bad: false          # skip frames with bad files (corrupt PNG, wrong size, bad labels, ...) and report them
+                         # at the end, instead of stopping at the first (also --skip-bad)
