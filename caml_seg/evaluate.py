@@ -20,7 +20,13 @@ from caml_seg.errors import DataError, UsageError
 
 def evaluate_model(model, loader, num_classes: int, device, channels_last: bool = False, amp: bool = False,
                    progress: bool = True, skips=None) -> dict:
-    """Confusion-matrix metrics of ``model`` over every batch of ``loader``.
+    """Confusion-matrix metrics of ``model`` over every batch of ``loader`` (see :func:`confusion_matrix`)."""
+    return confusion_matrix(model, loader, num_classes, device, channels_last, amp, progress, skips).compute()
+
+
+def confusion_matrix(model, loader, num_classes: int, device, channels_last: bool = False, amp: bool = False,
+                     progress: bool = True, skips=None):
+    """The :class:`~caml_seg.metrics.ConfusionMatrix` of ``model``'s predictions over ``loader``.
 
     Frames the batches skipped for bad data are counted into ``skips`` (a
     :class:`~caml_seg.data.torch_dataset.SkipLog`; by default the loader's dataset's), or without
@@ -47,7 +53,7 @@ def evaluate_model(model, loader, num_classes: int, device, channels_last: bool 
                 logits = model(b["inputs"], b["present"])
             cm.update(logits.argmax(dim=1), b["label"])
     model.train(was_training)
-    return cm.compute()
+    return cm
 
 
 def write_eval(path: str | Path, result: dict, info: dict, agents: list[str], modalities: list[str],

@@ -676,24 +676,10 @@ def confusion(model, loader, num_classes: int, device, channels_last: bool = Fal
               progress: bool = False):
     """The :class:`~caml_seg.metrics.ConfusionMatrix` of ``model`` over ``loader``, summed over the
     processes of a process group (each evaluating its shard, see make_loader's ``shard``)."""
-    import torch
-    from tqdm import tqdm
+    from caml_seg.evaluate import confusion_matrix
 
-    from caml_seg.data.torch_dataset import take_skips
-    from caml_seg.metrics import ConfusionMatrix
-
-    cm = ConfusionMatrix(num_classes)
-    was_training = model.training
-    model.eval()
-    with torch.inference_mode():
-        for batch in tqdm(loader, desc="eval", unit="batch", disable=not progress, leave=False, file=sys.stderr):
-            if not take_skips(batch, getattr(loader.dataset, "skips", None)):
-                continue
-            b = to_device(batch, device, channels_last)
-            with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
-                logits = model(b["inputs"], b["present"])
-            cm.update(logits.argmax(dim=1), b["label"])
-    model.train(was_training)
+    cm = confusion_matrix(model, loader, num_classes, device, channels_last, amp, progress,
+                          skips=getattr(loader.dataset, "skips", None))
     distributed.all_reduce_sum(cm.matrix, device)
     return cm
 

@@ -53,7 +53,7 @@ def register(sub) -> argparse.ArgumentParser:
                        help=f"{what}; default: CoPeD's name for the robot")
     p.add_argument("--name", help="dataset name in dataset.json (default: the --out folder's name)")
     p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), metavar="N",
-                   help="image threads (0 = in the main thread)")
+                   help="worker processes that decode, check and write the images (0 = all in the main process)")
     p.add_argument("--png-encoder", choices=["fpng", "cv2"], default=None,
                    help="RGB PNG writer: fpng (fast, files ~20%% larger; needs the fpng package) or cv2 (libpng "
                         "level 1); default: fpng when installed")

@@ -604,7 +604,7 @@ class _ForkPool:
         ctx = multiprocessing.get_context("fork")
         self.procs, self.job_w, self.result_r = [], [], []
         try:
-            for (job_r, job_w), (res_r, res_w) in pipes:
+            for (job_r, _job_w), (_res_r, res_w) in pipes:
                 others = [fd for fd in every if fd not in (job_r, res_w)]
                 proc = ctx.Process(target=_fork_worker, args=(sw, self.shm, slot_bytes, job_r, res_w, others),
                                    name="import-coped worker", daemon=True)
