@@ -179,15 +179,17 @@ def run_cli(args) -> int:
 
 
 def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = None, batch_size: int = 16,
-                    device: str = "auto", progress: bool = True) -> tuple[list[dict], dict, object]:
+                    device: str = "auto", progress: bool = True,
+                    skip_bad: bool = False) -> tuple[list[dict], dict, object]:
     """Evaluate a model under every input subset it supports (:mod:`caml_seg.input_subsets`).
 
     The frames are decoded once (into a :class:`~caml_seg.data.torch_dataset.FrameCache`) and
     each subset is a pass in which the inputs outside it are marked absent. Returns ``(rows,
     info, dataset)``, a row per subset, full inputs first: ``{"inputs": [[role, modality], ...],
-    "name": ..., **metrics}``.
+    "name": ..., **metrics}``. ``skip_bad`` as in :func:`evaluate` (every row then leaves out the
+    same frames).
     """
-    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset
+    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset, SkipLog
     from caml_seg.input_subsets import mask_present, subset_name, supported_subsets
     from caml_seg.train import make_loader
 
@@ -195,7 +197,7 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
     roles = list(dict.fromkeys(r for r, _ in info["inputs"]))
     mods = list(dict.fromkeys(m for _, m in info["inputs"]))
     ds = SegmentationDataset(data, sequences=sequences, size=size or info["size"], roles=roles, modalities=mods,
-                             cache=FrameCache(8 * 2**30))
+                             cache=FrameCache(8 * 2**30), skips=SkipLog() if skip_bad else None)
     if len(ds) == 0:
         raise UsageError(f"{ds.root} has no labelled frames to evaluate on")
     if ds.cache.fits(ds):
@@ -209,7 +211,7 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
 
     rows = []
     for subset in supported_subsets(info["inputs"]):
-        result = evaluate_model(model, masked(subset), info["num_classes"], dev, progress=progress)
+        result = evaluate_model(model, masked(subset), info["num_classes"], dev, progress=progress, skips=ds.skips)
         rows.append({"inputs": [list(x) for x in subset], "name": subset_name(subset), **result})
     return rows, info, ds
 
@@ -240,14 +242,23 @@ def write_json_atomic(path: str | Path, obj) -> None:
 def run_matrix_cli(args) -> int:
     """``caml-seg eval --matrix`` (see caml_seg.commands.eval)."""
     rows, info, ds = evaluate_matrix(args.checkpoint, args.data, split=args.split, size=args.size,
-                                     batch_size=args.batch_size, device=args.device, progress=not args.quiet)
+                                     batch_size=args.batch_size, device=args.device, progress=not args.quiet,
+                                     skip_bad=args.skip_bad)
+    skips = ds.skips
+    frames = len(ds) if skips is None else sum(ds.frame_key(i) not in skips for i in range(len(ds)))
+    if frames == 0:
+        raise DataError(ds.root, f"every frame was skipped, nothing was evaluated\n{skips.report()}")
     names = [c["name"] for c in info["classes"]]
     target = Path(args.json) if args.json else Path(info["path"]).parent / "eval_matrix.json"
     write_json_atomic(target, {"classes": names, "variant": info["variant"], "stage": info["stage"],
                                "checkpoint": info["path"], "data": str(ds.root), "split": args.split,
-                               "sequences": ds.sequences, "frames": len(ds), "rows": rows})
-    print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {len(ds)} frames, "
+                               "sequences": ds.sequences, "frames": frames, "rows": rows,
+                               **({} if skips is None else {"skipped": [{"file": f, "reason": why}
+                                                                        for f, why in skips.frames.values()]})})
+    print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {frames} frames, "
           f"under every input subset it supports (IoU in %):")
     print(format_matrix(rows, names))
+    if skips is not None:
+        print(f"caml-seg eval: {skips.report()}", file=sys.stderr)
     print(f"wrote {target}")
     return 0

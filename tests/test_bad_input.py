@@ -220,6 +220,20 @@ def test_eval_skip_bad_counts_each_bad_frame_once(workers, ds, ckpts, tmp_path, 
     assert sorted(s["file"] for s in result["skipped"]) == [str(ds / f) for f in files]
 
 
+def test_eval_matrix_skip_bad_leaves_the_same_frames_out_of_every_row(ds, ckpts, tmp_path, capsys):
+    files = break_three_frames(ds)
+    target = tmp_path / "matrix.json"
+    argv = ["eval", ckpts["caml"], "--data", ds, "--quiet", "--matrix", "--json", target]
+    rc, out = run(capsys, *argv)
+    assert_error(rc, out, "seq_002/frames.jsonl: line 4")
+    rc, out = run(capsys, *argv, "--skip-bad")
+    assert rc == 0, out
+    assert_skip_report(out, "eval", files, ds)
+    result = json.loads(target.read_text())
+    assert result["frames"] == 24 - 3 and len(result["rows"]) == 2
+    assert sorted(s["file"] for s in result["skipped"]) == [str(ds / f) for f in files]
+
+
 def test_predict_skip_bad_counts_and_leaves_the_bad_frames_out(ds, ckpts, tmp_path, capsys):
     files = break_three_frames(ds)
     strips = tmp_path / "strips"

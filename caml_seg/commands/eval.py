@@ -52,7 +52,5 @@ def run(args) -> int:
     if args.matrix:
         if args.agents or args.modalities:
             raise UsageError("--matrix evaluates every input subset: drop --agents and --modalities")
-        if args.skip_bad:
-            raise UsageError("--skip-bad is not supported with --matrix")
         return run_matrix_cli(args)
     return run_cli(args)
