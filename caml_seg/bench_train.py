@@ -16,7 +16,9 @@ As in ``caml-seg train``, a dataset that fits ``cache_gb`` is first decoded into
 fill time is reported, once per run) and then served without workers; ``--no-cache`` measures
 the pipeline that decodes PNGs every step instead.
 ``pipeline_cost`` = 1 − pipeline/memory frames/s: the share of training time spent waiting on
-data (target < 10 %). Uses the default dataset when ``--data`` is not given.
+data (target < 10 %); it is a difference of two timings and carries their noise (±10 % on a
+2-core machine). ``data_wait_share`` is measured directly: the time the pipeline blocks spend
+inside ``next(loader)`` over their total time. Uses the default dataset when ``--data`` is not given.
 """
 
 from __future__ import annotations
@@ -69,20 +71,32 @@ def bench_stage(variant: str, stage_name: str, data: Path, cfg: dict, steps: int
         # batches the workers prefetched while the memory block ran came for free: step past them
         workers = stage.train_loader.num_workers
         queued = workers * 4 if workers > 0 else 0
-        pipe_s = mem_s = 0.0
+        pipe_s = mem_s = wait_s = 0.0
         pipe_n = mem_n = 0
+
+        def waited(k):
+            """The next ``k`` batches, timing how long the training loop blocks on each."""
+            nonlocal wait_s
+            for _ in range(k):
+                t = time.perf_counter()
+                batch = next(loader_iter)
+                wait_s += time.perf_counter() - t
+                yield batch
+
         for _ in range(rounds):
             for _ in range(queued):
                 next(loader_iter)
-            dt, n = _timed_steps(stage, (next(loader_iter) for _ in range(steps)))
+            dt, n = _timed_steps(stage, waited(steps))
             pipe_s, pipe_n = pipe_s + dt, pipe_n + n
             dt, n = _timed_steps(stage, in_memory)
             mem_s, mem_n = mem_s + dt, mem_n + n
-        del loader_iter
+        loader_iter = None  # stops the workers
     pipe, mem = pipe_n / pipe_s, mem_n / mem_s
     return {"variant": variant, "stage": stage_name, "size": cfg["size"], "batch_size": cfg["batch_size"],
-            "workers": workers, "cached": cached, "cache_fill_s": fill_s, "frames": len(ds), "steps": steps * rounds, "threads": torch.get_num_threads(),
-            "pipeline_frames_per_s": pipe, "memory_frames_per_s": mem, "pipeline_cost": 1.0 - pipe / mem}
+            "workers": workers, "cached": cached, "cache_fill_s": fill_s, "frames": len(ds), "steps": steps * rounds,
+            "threads": torch.get_num_threads(),
+            "pipeline_frames_per_s": pipe, "memory_frames_per_s": mem, "pipeline_cost": 1.0 - pipe / mem,
+            "data_wait_share": wait_s / pipe_s}
 
 
 def main(argv=None) -> int:
@@ -120,8 +134,9 @@ def main(argv=None) -> int:
     rows = []
     print(f"device {select_device(args.device)}, data {data}, {cfg['size']}², batch {cfg['batch_size']}, "
           f"cache_gb {cfg['cache_gb']}, {cfg['workers']} worker(s) when not cached", flush=True)
-    print("| variant | stage | cached (fill s) | workers | pipeline frames/s | memory frames/s | pipeline cost |")
-    print("|---|---|---|---:|---:|---:|---:|", flush=True)
+    print("| variant | stage | cached (fill s) | workers | pipeline frames/s | memory frames/s | pipeline cost "
+          "| waiting for data |")
+    print("|---|---|---|---:|---:|---:|---:|---:|", flush=True)
     for variant in args.variants.split(","):
         if variant not in VARIANTS:
             print(f"unknown variant {variant!r}", file=sys.stderr)
@@ -131,7 +146,8 @@ def main(argv=None) -> int:
             rows.append(r)
             fill = f"yes ({r['cache_fill_s']:.1f})" if r["cached"] else "no"
             print(f"| {variant} | {stage} | {fill} | {r['workers']} | {r['pipeline_frames_per_s']:.1f} | {r['memory_frames_per_s']:.1f} | "
-                  f"{100 * r['pipeline_cost']:.1f} % |", flush=True)
+                  f"{100 * r['pipeline_cost']:.1f} % | "
+                  f"{100 * r['data_wait_share']:.1f} % |", flush=True)
     if args.json:
         from caml_seg.data.format import write_bytes_atomic
 
