@@ -129,12 +129,14 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     vals = [v for v in values if v is not None and not math.isnan(v)]
     if not vals:
         return math.nan, math.nan
-    return statistics.fmean(vals), (statistics.stdev(vals) if len(vals) > 1 else 0.0)
+    return statistics.fmean(vals), (statistics.stdev(vals) if len(vals) > 1 else math.nan)  # one seed: no std
 
 
 def _fmt(ms: tuple[float, float]) -> str:
     m, s = ms
-    return "–" if math.isnan(m) else f"{100 * m:.1f} ± {100 * s:.1f}"
+    if math.isnan(m):
+        return "–"
+    return f"{100 * m:.1f}" if math.isnan(s) else f"{100 * m:.1f} ± {100 * s:.1f}"
 
 
 def summary(results: dict) -> dict:
@@ -158,7 +160,7 @@ def write_plots(results: dict, folder: Path) -> list[Path]:
     width = 0.8 / len(worlds)
     for k, w in enumerate(worlds):
         means = [100 * s[row][w][0] for row, *_ in ROWS]
-        stds = [100 * s[row][w][1] for row, *_ in ROWS]
+        stds = [0.0 if math.isnan(s[row][w][1]) else 100 * s[row][w][1] for row, *_ in ROWS]
         ax.bar([i + k * width for i in range(len(ROWS))], means, width, yerr=stds, capsize=3, label=w)
     ax.set_xticks([i + width * (len(worlds) - 1) / 2 for i in range(len(ROWS))])
     ax.set_xticklabels([r[0] for r in ROWS], rotation=25, ha="right", fontsize=8)
@@ -203,7 +205,8 @@ def write_report(results: dict, path: Path, command: str) -> None:
              f"Command: `{command}`", "",
              f"Settings: {json.dumps(results['settings'])}; seeds {results['seeds']}; "
              f"wall time {results['elapsed_s'] / 60:.0f} min.", "",
-             "Validation mIoU (%), mean ± std over seeds, dataset-level confusion matrix (ignore = 255).", "",
+             "Validation mIoU (%), " + ("mean ± std over seeds" if len(results["seeds"]) > 1 else
+                                        "one seed (no std)") + ", dataset-level confusion matrix (ignore = 255).", "",
              "| method | " + " | ".join(worlds) + " | paper (indoor / outdoor) |",
              "|---|" + "---:|" * len(worlds) + "---:|"]
     paper_of = {"FCN (ground RGB)": "fcn", "AML (ground RGB-D → RGB)": "aml", "CAML": "caml",
