@@ -10,11 +10,10 @@ numbers come from. NaN (a class in neither prediction nor truth) is written as n
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 from pathlib import Path
 
+from caml_seg.data.format import write_json_atomic
 from caml_seg.errors import DataError, UsageError
 
 
@@ -71,7 +70,7 @@ def write_eval(path: str | Path, result: dict, info: dict, agents: list[str], mo
         **(extra or {}),
     }
     obj = json_safe(obj)
-    write_json_atomic(path, obj)
+    write_json_atomic(Path(path), obj)
     return obj
 
 
@@ -229,18 +228,9 @@ def format_matrix(rows: list[dict], class_names: list[str]) -> str:
     return "\n".join(lines)
 
 
-def write_json_atomic(path: str | Path, obj) -> None:
-    from caml_seg.metrics import json_safe
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(json_safe(obj), indent=2) + "\n")
-    tmp.replace(path)
-
-
 def run_matrix_cli(args) -> int:
     """``caml-seg eval --matrix`` (see caml_seg.commands.eval)."""
+    from caml_seg.metrics import json_safe
     rows, info, ds = evaluate_matrix(args.checkpoint, args.data, split=args.split, size=args.size,
                                      batch_size=args.batch_size, device=args.device, progress=not args.quiet,
                                      skip_bad=args.skip_bad)
@@ -250,11 +240,11 @@ def run_matrix_cli(args) -> int:
         raise DataError(ds.root, f"every frame was skipped, nothing was evaluated\n{skips.report()}")
     names = [c["name"] for c in info["classes"]]
     target = Path(args.json) if args.json else Path(info["path"]).parent / "eval_matrix.json"
-    write_json_atomic(target, {"classes": names, "variant": info["variant"], "stage": info["stage"],
+    write_json_atomic(target, json_safe({"classes": names, "variant": info["variant"], "stage": info["stage"],
                                "checkpoint": info["path"], "data": str(ds.root), "split": args.split,
                                "sequences": ds.sequences, "frames": frames, "rows": rows,
                                **({} if skips is None else {"skipped": [{"file": f, "reason": why}
-                                                                        for f, why in skips.frames.values()]})})
+                                                                        for f, why in skips.frames.values()]})}))
     print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {frames} frames, "
           f"under every input subset it supports (IoU in %):")
     print(format_matrix(rows, names))

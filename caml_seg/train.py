@@ -465,9 +465,9 @@ def _resume_metrics(run_dir: Path, stages: list[str], path: Path) -> None:
 
 
 def _write_yaml_atomic(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(yaml.safe_dump(obj, sort_keys=False))
-    tmp.replace(path)
+    from caml_seg.data.format import write_bytes_atomic
+
+    write_bytes_atomic(path, yaml.safe_dump(obj, sort_keys=False).encode())
 
 
 def make_adam(params, cfg: dict):
