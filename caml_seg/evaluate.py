@@ -190,7 +190,7 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
     """
     from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset, SkipLog
     from caml_seg.input_subsets import mask_present, subset_name, supported_subsets
-    from caml_seg.train import make_loader
+    from caml_seg.train import cache_into_memory, make_loader
 
     model, info, _reader, sequences, dev = _load_for_eval(checkpoint, data, split, device)
     roles = list(dict.fromkeys(r for r, _ in info["inputs"]))
@@ -199,9 +199,7 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
                              cache=FrameCache(8 * 2**30), skips=SkipLog() if skip_bad else None)
     if len(ds) == 0:
         raise UsageError(f"{ds.root} has no labelled frames to evaluate on")
-    if ds.cache.fits(ds):
-        ds.fill_cache()
-        ds.cached = True
+    cache_into_memory(ds.cache, (ds,), {"threads": None, "progress": False, "cache_gb": 8, "workers": 1})
     loader = make_loader(ds, {"batch_size": batch_size, "workers": 1, "seed": 0}, shuffle=False, device=dev)
 
     def masked(subset):
