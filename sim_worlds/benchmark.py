@@ -1,7 +1,7 @@
 """Throughput of aligned two-robot frames: end to end (render RGB + depth + labels for both
 robots, noise, PNG encode, write) against the rendering ceiling of the same scenes (render only).
 
-    python -m sim_worlds.benchmark --size 224 --frames 120 --workers 2
+    python -m sim_worlds.benchmark --size 224 --frames 120 --workers 2 [--breakdown]
 
 Each worker process runs one sequence (its own world layout) with one rasteriser thread; the
 figure is total frames over wall time, scene construction excluded. The two measurements
@@ -68,6 +68,64 @@ def measure(world: str, size: int, frames: int, workers: int, rounds: int = 3) -
             "cpu_ratio": round(med["render_only_cpu_ms"] / med["end_to_end_cpu_ms"], 3)}
 
 
+def _breakdown(args):
+    world, size, frames = args
+    import tempfile
+    from pathlib import Path
+
+    from caml_seg.data.format import IMAGE_KEYS, encode_png
+    from sim_worlds.pipeline import Settings, SequenceSim, _writer
+
+    s = Settings(world=world, frames=frames, size=size, seed=0, sequences=1)
+    sim = SequenceSim(s, 0)
+    cpu = dict.fromkeys(("render", "noise", "encode", "write", "frame"), 0.0)
+    nbytes = 0
+    clock = time.process_time
+    try:
+        sim.render(0)
+        with tempfile.TemporaryDirectory() as tmp:
+            w = _writer(Path(tmp), s)
+            for i in range(frames):
+                t0 = clock()
+                views = sim.render(i)
+                t1 = clock()
+                agents = sim.sensor_images(views, i)
+                t2 = clock()
+                cpu["render"] += t1 - t0
+                cpu["noise"] += t2 - t1
+                for name, e in agents.items():
+                    for key, (kind, clean) in IMAGE_KEYS.items():
+                        if e.get(key) is not None:
+                            t3 = clock()
+                            data = encode_png(e[key])
+                            t4 = clock()
+                            w._write_image("seq_000", name, kind, clean, f"{i:06d}", data)
+                            cpu["encode"] += t4 - t3
+                            cpu["write"] += clock() - t4
+                            nbytes += len(data)
+            with tempfile.TemporaryDirectory() as tmp:  # the whole frame, as generate writes it
+                w = _writer(Path(tmp), s)
+                t0 = clock()
+                for i in range(frames):
+                    w.write_frame("seq_000", i, float(sim.times[i]), sim.frame(i))
+                cpu["frame"] = clock() - t0
+    finally:
+        sim.close()
+    return {k: 1000 * v / frames for k, v in cpu.items()} | {"kb": nbytes / frames / 1024}
+
+
+def breakdown(world: str, size: int, frames: int) -> dict:
+    """CPU milliseconds per aligned frame, stage by stage, in one process with one rasteriser
+    thread: render (both robots), noise (ground RGB-D + millimetre depth), PNG encode, file writes
+    (atomic, eight files), and the whole frame as ``generate`` writes it."""
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(1, initializer=_init, initargs=(None, 1)) as pool:
+        r = pool.apply(_breakdown, ((world, size, frames),))
+    r["other"] = r["frame"] - r["render"] - r["noise"] - r["encode"] - r["write"]
+    return {"world": world, "size": size, "frames": frames} | {k: round(v, 2) for k, v in r.items()}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--size", type=int, default=224, help="square image side (default: %(default)s)")
@@ -76,8 +134,10 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=3, help="alternating ceiling/end-to-end rounds (default: %(default)s)")
     p.add_argument("--worlds", default="indoor,outdoor", help="comma-separated (default: %(default)s)")
     p.add_argument("--json", default=None, help="also write the results to this file")
+    p.add_argument("--breakdown", action="store_true",
+                   help="also time each stage of a frame (render, noise, encode, write) in one process")
     a = p.parse_args(argv)
-    rows = []
+    rows, stages = [], []
     for world in a.worlds.split(","):
         r = measure(world, a.size, a.frames, a.workers, a.rounds)
         rows.append(r)
@@ -87,12 +147,21 @@ def main(argv=None) -> int:
               f" {r['render_only_cpu_ms']:.1f} ms = {100 * r['cpu_ratio']:.0f}%  ({a.workers} workers, {a.frames} frames"
               f" each, median of {a.rounds})",
               flush=True)
+    if a.breakdown:
+        for world in a.worlds.split(","):
+            b = breakdown(world, a.size, a.frames)
+            stages.append(b)
+            budget = b["render"] * (1 / 0.8 - 1)
+            print(f"{world:8s} {a.size}²  CPU ms per frame, one process: render {b['render']:.2f}   noise {b['noise']:.2f}"
+                  f"   encode {b['encode']:.2f}   write {b['write']:.2f} ({b['kb']:.0f} KB)   other {b['other']:.2f}"
+                  f"   = frame {b['frame']:.2f};  80% of the ceiling leaves {budget:.2f} ms after rendering",
+                  flush=True)
     if a.json:
         from pathlib import Path
 
         from caml_seg.data.format import write_json_atomic
 
-        write_json_atomic(Path(a.json), {"rows": rows, "cpus": os.cpu_count(), "load": os.getloadavg(),
+        write_json_atomic(Path(a.json), {"rows": rows, "stages": stages, "cpus": os.cpu_count(), "load": os.getloadavg(),
                                          "time": time.strftime("%Y-%m-%d %H:%M")})
     return 0
 

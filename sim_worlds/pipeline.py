@@ -129,7 +129,11 @@ class SequenceSim:
 
     def frame(self, i: int) -> dict:
         """The agents entry of DatasetWriter.write_frame for frame ``i`` (noise applied)."""
-        views = self.render(i)
+        return self.sensor_images(self.render(i), i)
+
+    def sensor_images(self, views: dict, i: int) -> dict:
+        """What the robots' sensors deliver from the clean ``views`` of frame ``i``: the ground
+        robot's noisy RGB-D beside its clean images, millimetre depth, dropped frames left out."""
         nrng = self.settings.rng(self.index, _FRAME, i)
         agents = {}
         for name, v in views.items():

@@ -29,6 +29,7 @@ import cv2
 import fpng
 import numpy as np
 
+from caml_seg.data.png import encode_gray_png
 from caml_seg.errors import DataError
 
 FORMAT = "caml-seg-dataset"
@@ -47,8 +48,8 @@ IMAGE_KEYS = {
     "clean_rgb": ("rgb", True),
     "clean_depth": ("depth", True),
 }
-#: libpng settings for depth and labels: zlib level 1 with run-length matching and the "sub" filter
-#: encodes a noisy 224² depth image about 2.5× faster than level 1 alone, with slightly smaller files.
+#: libpng settings (zlib level 1 with run-length matching and the "sub" filter) for the CoPeD
+#: importer's optional libpng colour path; depth and labels are written by ``png.encode_gray_png``.
 PNG_PARAMS = [
     cv2.IMWRITE_PNG_COMPRESSION, 1,
     cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
@@ -80,11 +81,14 @@ def encode_png(image: np.ndarray) -> bytes:
     """PNG bytes of an RGB uint8 (H, W, 3), or a single-channel uint8/uint16 (H, W) image.
 
     RGB goes through fpng (lossless, about 9x faster than libpng at level 1 on a noisy image,
-    files about 14% larger); fpng writes only 8-bit colour, so depth and labels use libpng.
+    files about 14% larger); fpng writes only 8-bit colour, so depth and labels go through
+    :func:`caml_seg.data.png.encode_gray_png` (ISA-L deflate, 3-10x faster than libpng).
     """
     img = np.ascontiguousarray(image)
     if img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8:
         return fpng.from_ndarray(img)
+    if img.ndim == 2 and img.dtype in (np.uint8, np.uint16) and img.size:
+        return encode_gray_png(img)
     ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
     if not ok:
         raise ValueError(f"could not encode image of shape {image.shape} and dtype {image.dtype} as PNG")
@@ -387,6 +391,7 @@ class DatasetWriter:
             write_json_atomic(path, info)
         self._agents = {a.name for a in self.info.agents}
         self._done: dict[str, set[int]] = {}
+        self._folders: dict[tuple, str] = {}
 
     def _open_sequence(self, sequence: str) -> set[int]:
         if sequence in self._done:
@@ -411,6 +416,27 @@ class DatasetWriter:
         self._done[sequence] = done
         return done
 
+    def _write_image(self, sequence: str, agent: str, kind: str, clean: bool, file: str, data: bytes) -> None:
+        """``write_bytes_atomic`` for one image, with string paths and its folder made once per
+        writer: a frame writes eight files, and pathlib and mkdir calls had cost as much as a
+        PNG encode (``sim_worlds.benchmark --breakdown``)."""
+        key = (sequence, agent, kind, clean)
+        folder = self._folders.get(key)
+        if folder is None:
+            path = image_path(self.root, sequence, agent, kind, "x", clean).parent
+            path.mkdir(parents=True, exist_ok=True)
+            folder = self._folders[key] = str(path)
+        target = f"{folder}/{file}.png"
+        tmp = f"{folder}/.{file}.png.tmp{os.getpid()}"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+        finally:
+            os.close(fd)
+        os.replace(tmp, target)
+
     def done_indices(self, sequence: str) -> set[int]:
         """Indices of the frames of ``sequence`` that are complete on disk."""
         return set(self._open_sequence(sequence))
@@ -434,7 +460,7 @@ class DatasetWriter:
                     continue
                 img = np.asarray(entry[key])
                 check_image(img, kind, f"{sequence}/{name}/{key}")
-                write_bytes_atomic(image_path(self.root, sequence, name, kind, file, clean), encode_png(img))
+                self._write_image(sequence, name, kind, clean, file, encode_png(img))
             record = {
                 "stamp": float(entry["stamp"]),
                 "file": file,
