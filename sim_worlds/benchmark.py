@@ -74,7 +74,7 @@ def _breakdown(args):
     from pathlib import Path
 
     from caml_seg.data.format import IMAGE_KEYS, encode_png
-    from sim_worlds.pipeline import Settings, SequenceSim, _writer
+    from sim_worlds.pipeline import SequenceSim, Settings, _writer
 
     s = Settings(world=world, frames=frames, size=size, seed=0, sequences=1)
     sim = SequenceSim(s, 0)
