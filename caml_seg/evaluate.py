@@ -178,17 +178,19 @@ def run_cli(args) -> int:
 
 
 def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = None, batch_size: int = 16,
-                    device: str = "auto", progress: bool = True,
-                    skip_bad: bool = False) -> tuple[list[dict], dict, object]:
+                    device: str = "auto", progress: bool = True, skip_bad: bool = False,
+                    control: bool = False) -> tuple[list[dict], dict, object]:
     """Evaluate a model under every input subset it supports (:mod:`caml_seg.input_subsets`).
 
     The frames are decoded once (into a :class:`~caml_seg.data.torch_dataset.FrameCache`) and
     each subset is a pass in which the inputs outside it are marked absent. Returns ``(rows,
     info, dataset)``, a row per subset, full inputs first: ``{"inputs": [[role, modality], ...],
     "name": ..., **metrics}``. ``skip_bad`` as in :func:`evaluate` (every row then leaves out the
-    same frames).
+    same frames). ``control``: a second row, full inputs but the aerial robot's from another frame
+    (:class:`~caml_seg.data.torch_dataset.AgentFromOtherFrame`), tells whether the model uses
+    what the drone sees.
     """
-    from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset, SkipLog
+    from caml_seg.data.torch_dataset import AgentFromOtherFrame, FrameCache, SegmentationDataset, SkipLog
     from caml_seg.input_subsets import mask_present, subset_name, supported_subsets
     from caml_seg.train import cache_into_memory, make_loader
 
@@ -210,6 +212,18 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
     for subset in supported_subsets(info["inputs"]):
         result = evaluate_model(model, masked(subset), info["num_classes"], dev, progress=progress, skips=ds.skips)
         rows.append({"inputs": [list(x) for x in subset], "name": subset_name(subset), **result})
+    if control:
+        if "aerial" not in roles:
+            raise UsageError(f"--control swaps the aerial robot's inputs; the {info['variant']} {info['stage']} "
+                             "does not use the aerial robot")
+        if len(ds) < 2:
+            raise UsageError("--control needs at least two frames to pair each with another")
+        swapped = make_loader(AgentFromOtherFrame(ds, "aerial"), {"batch_size": batch_size, "workers": 1, "seed": 0},
+                              shuffle=False, device=dev)
+        result = evaluate_model(model, swapped, info["num_classes"], dev, progress=progress, skips=ds.skips)
+        full = supported_subsets(info["inputs"])[0]
+        rows.insert(1, {"inputs": [list(x) for x in full], "control": "aerial inputs from another frame",
+                        "name": subset_name(full) + " (aerial from another frame)", **result})
     return rows, info, ds
 
 
@@ -231,7 +245,7 @@ def run_matrix_cli(args) -> int:
     from caml_seg.metrics import json_safe
     rows, info, ds = evaluate_matrix(args.checkpoint, args.data, split=args.split, size=args.size,
                                      batch_size=args.batch_size, device=args.device, progress=not args.quiet,
-                                     skip_bad=args.skip_bad)
+                                     skip_bad=args.skip_bad, control=args.control)
     skips = ds.skips
     frames = len(ds) if skips is None else sum(ds.frame_key(i) not in skips for i in range(len(ds)))
     if frames == 0:

@@ -107,3 +107,50 @@ def test_matrix_rows_equal_plain_evaluation_with_those_inputs(tiny_dataset, tmp_
         assert rows[key]["iou"] == plain["iou"]
 
     assert main(["eval", str(run), "--data", str(tiny_dataset), "--matrix", "--agents", "ground"]) == 2
+
+
+def test_control_row_pairs_frames_with_another_frames_drone(tiny_dataset, tmp_path):
+    """--control: sample i gets sample (i + n/2)'s drone inputs and keeps its own ground inputs and
+    label; a model whose fusion weights for the drone are zero (it cannot see the drone) scores
+    exactly the same with the right drone frame, another frame's, and none."""
+    from caml_seg.data.torch_dataset import AgentFromOtherFrame, SegmentationDataset
+    from caml_seg.evaluate import evaluate_matrix
+    from caml_seg.models.fusion import AgentFusion
+
+    run = tmp_path / "run"
+    assert main(["train", "--variant", "caml", "--data", str(tiny_dataset), "--out", str(run), *TINY]) == 0
+
+    ds = SegmentationDataset(tiny_dataset, size=64, roles=["ground", "aerial"], modalities=["rgb"])
+    swapped = AgentFromOtherFrame(ds, "aerial")
+    n = len(ds)
+    both = [i for i in range(n) if ds[i]["present"]["aerial"]["rgb"] and ds[(i + n // 2) % n]["present"]["aerial"]["rgb"]]
+    assert len(both) >= 3
+    for i in both[:3]:
+        a, own, other = swapped[i], ds[i], ds[(i + n // 2) % n]
+        assert torch.equal(a["inputs"]["aerial"]["rgb"], other["inputs"]["aerial"]["rgb"])
+        assert not torch.equal(a["inputs"]["aerial"]["rgb"], own["inputs"]["aerial"]["rgb"])
+        assert torch.equal(a["inputs"]["ground"]["rgb"], own["inputs"]["ground"]["rgb"])
+        assert torch.equal(a["label"], own["label"])
+
+    assert main(["eval", str(run), "--data", str(tiny_dataset), "--matrix", "--control", "--quiet"]) == 0
+    rows = json.loads((run / "eval_matrix.json").read_text())["rows"]
+    assert [r.get("control") for r in rows] == [None, "aerial inputs from another frame", None]
+    assert rows[1]["inputs"] == rows[0]["inputs"] == [list(G), list(A)]
+
+    model, _ = load_checkpoint(run)
+    ckpt = torch.load(run / "student.pt", weights_only=True)
+    for name, mod in model.named_modules():
+        if isinstance(mod, AgentFusion):
+            k, c = mod.agents.index("aerial"), mod.proj.out_channels
+            ckpt["state_dict"][f"{name}.proj.weight"][:, k * c:(k + 1) * c] = 0
+    blind = tmp_path / "blind.pt"
+    torch.save(ckpt, blind)
+    rows, _, _ = evaluate_matrix(blind, tiny_dataset, progress=False, control=True)
+    assert len(rows) == 3
+    for r in rows[1:]:
+        assert r["miou"] == pytest.approx(rows[0]["miou"], abs=1e-12) and r["iou"] == rows[0]["iou"]
+
+    assert main(["eval", str(run), "--data", str(tiny_dataset), "--control"]) == 2
+    fcn = tmp_path / "fcn"
+    assert main(["train", "--variant", "fcn", "--data", str(tiny_dataset), "--out", str(fcn), *TINY]) == 0
+    assert main(["eval", str(fcn), "--data", str(tiny_dataset), "--matrix", "--control"]) == 2

@@ -19,6 +19,10 @@ The result goes to --json FILE, else to eval.json next to the checkpoint.
 prints one row per subset; the rows go to eval_matrix.json (or --json FILE).
 
   caml-seg eval runs/caml-dropout --data datasets/indoor-s1 --split val --matrix
+
+--control (with --matrix) adds a row with every input present but the drone's taken from another
+frame, half the evaluated frames away: a model that uses what the drone sees loses accuracy
+there; one that ignores the drone scores as with the right frame.
 """
 
 
@@ -31,6 +35,8 @@ def register(subparsers):
     p.add_argument("--modalities", metavar="M[,N]", help="modalities present: rgb, depth (default: all it uses)")
     p.add_argument("--matrix", action="store_true",
                    help="evaluate under every input subset the model supports (not with --agents/--modalities)")
+    p.add_argument("--control", action="store_true",
+                   help="with --matrix: also evaluate with the drone's inputs from another frame (does it use them?)")
     p.add_argument("--json", metavar="FILE", help="where to write the result (default: eval.json beside the checkpoint)")
     p.add_argument("--split", choices=["all", "train", "val"], default="all",
                    help="all frames (default) or the run's recorded train/val sequences")
@@ -53,4 +59,6 @@ def run(args) -> int:
         if args.agents or args.modalities:
             raise UsageError("--matrix evaluates every input subset: drop --agents and --modalities")
         return run_matrix_cli(args)
+    if args.control:
+        raise UsageError("--control is a row of --matrix: add --matrix")
     return run_cli(args)

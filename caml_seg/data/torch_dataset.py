@@ -312,6 +312,38 @@ class SegmentationDataset(Dataset):
         return time.perf_counter() - t0
 
 
+class AgentFromOtherFrame(Dataset):
+    """``dataset`` with one robot's inputs taken from another frame, half the dataset away.
+
+    A control for collaboration (``caml-seg eval --matrix --control``): a model that uses what
+    that robot sees should lose accuracy when it sees the wrong scene; one that does not is
+    unchanged. Sample ``i`` holds sample ``i``'s label and other robots' inputs with ``role``'s
+    inputs (and presence) from sample ``(i + len // 2) % len``.
+    """
+
+    def __init__(self, dataset: SegmentationDataset, role: str):
+        if role not in dataset.roles:
+            raise ValueError(f"role {role!r} is not among the dataset's roles {dataset.roles}")
+        self.dataset, self.role = dataset, role
+        self.shift = len(dataset) // 2
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def other(self, i: int) -> int:
+        return (i + self.shift) % len(self.dataset)
+
+    def __getitem__(self, i: int) -> dict | BadFrame:
+        own, other = self.dataset[i], self.dataset[self.other(i)]
+        if isinstance(own, BadFrame):
+            return own
+        if isinstance(other, BadFrame):  # the frame is left out, as its partner is
+            return BadFrame(self.dataset.frame_key(i), other.path, other.message)
+        own["inputs"][self.role] = other["inputs"][self.role]
+        own["present"][self.role] = other["present"][self.role]
+        return own
+
+
 class FrameCache:
     """Decoded, resized images shared by every dataset of a run (train and validation split,
     teacher and student stage), so that PNGs are decoded once per run and training steps read
