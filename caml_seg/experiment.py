@@ -12,9 +12,13 @@ runs are trained with the same settings:
                    without distillation, the control that separates *collaboration* from *KD*
 =================  ==========================================================================
 
-Evaluated on the validation sequences as in training (dataset-level mIoU), plus: the CAML
-teacher itself (RGB-D from both robots) and the CAML and Pre-fusion students tested with the
-ground robot alone. Runs are resumable: a run with an ``eval.json`` is skipped, a partial one is
+Evaluated on the validation sequences as in training (dataset-level mIoU) and, with
+``--test-sequences N`` (default 6), on a held-out test dataset of N more sequences generated
+with another data seed (worlds no run trained or validated on; more frames, so a steadier
+figure than one validation sequence), plus: the CAML teacher itself (RGB-D from both robots), the
+two-robot students tested with the ground robot alone, and two controls with the drone's inputs
+taken from another frame (``eval --matrix --control``), which tell whether a student uses what
+the drone sees. Runs are resumable: a run with an ``eval.json`` is skipped, a partial one is
 continued, so an interrupted experiment picks up where it stopped.
 """
 
@@ -39,10 +43,15 @@ ROWS = [
     ("CAML teacher (both robots RGB-D)", "caml", "teacher.pt", None),
     ("CAML student, ground robot alone", "caml", "student.pt", ["ground"]),
     ("Pre-fusion student, ground robot alone", "prefusion", "student.pt", ["ground"]),
+    ("Two-robot RGB no KD, ground robot alone", "rgb2", "student.pt", ["ground"]),
+    ("CAML student, drone from another frame", "caml", "student.pt", "control"),
+    ("Two-robot RGB no KD, drone from another frame", "rgb2", "student.pt", "control"),
 ]
 RUNS = {"fcn": "fcn", "aml": "aml", "caml": "caml", "prefusion": "prefusion", "rgb2": "caml"}
 #: the paper's mIoU (%), indoor / outdoor (REFERENCE.md §1)
 PAPER = {"fcn": (51.2, 56.2), "aml": (55.9, 60.3), "caml": (60.1, 66.8), "prefusion": (59.2, 65.8)}
+#: the held-out test worlds are generated with data seed + this
+TEST_SEED_OFFSET = 1000
 DISCUSSION_MARK = "<!-- discussion: text below this line is kept when the experiment rewrites the file -->"
 
 
@@ -74,27 +83,41 @@ def train_run(name: str, data: Path, run_dir: Path, seed: int, overrides: list[s
     return run_dir
 
 
-def evaluate_row(run_dir: Path, ckpt: str, data: Path, agents, batch_size: int) -> dict:
-    from caml_seg.evaluate import evaluate
+def evaluate_row(run_dir: Path, ckpt: str, data: Path, agents, batch_size: int, split: str = "val") -> dict:
+    """Metrics of one table row: ``agents`` present (None = all the model uses), or ``"control"``:
+    every input, the drone's from another frame."""
+    from caml_seg.evaluate import evaluate, evaluate_matrix
 
-    result, _info, _roles, _mods, _ds = evaluate(run_dir / ckpt, data, agents=agents, split="val",
+    if agents == "control":
+        rows, _info, _ds = evaluate_matrix(run_dir / ckpt, data, split=split, batch_size=batch_size, progress=False,
+                                           control=True)
+        return {k: v for k, v in rows[1].items() if k not in ("inputs", "name", "control")}
+    result, _info, _roles, _mods, _ds = evaluate(run_dir / ckpt, data, agents=agents, split=split,
                                                  batch_size=batch_size, workers=1, progress=False)
     return result
 
 
 def run_experiment(out: Path, worlds: list[str], seeds: list[int], frames: int, sequences: int, gen_size: int,
-                   preset: str, overrides: list[str], data_seed: int = 0, progress: bool = True) -> dict:
-    """Train and evaluate everything; returns (and writes to ``out/results.json``) the raw numbers."""
+                   preset: str, overrides: list[str], data_seed: int = 0, progress: bool = True,
+                   test_sequences: int = 0) -> dict:
+    """Train and evaluate everything; returns (and writes to ``out/results.json``) the raw numbers.
+
+    ``test_sequences`` > 0: every row is also evaluated on all frames of that many sequences per
+    world generated with data seed ``data_seed + TEST_SEED_OFFSET``."""
     started = time.time()
     results: dict = {"worlds": {}, "seeds": seeds, "settings": {
         "frames": frames, "sequences": sequences, "gen_size": gen_size, "preset": preset,
-        "overrides": overrides, "data_seed": data_seed}}
+        "overrides": overrides, "data_seed": data_seed, "test_sequences": test_sequences}}
     batch = 16
     data = {w: dataset_for(w, frames, sequences, gen_size, data_seed, progress) for w in worlds}
+    test = {w: dataset_for(w, frames, test_sequences, gen_size, data_seed + TEST_SEED_OFFSET, progress)
+            for w in worlds} if test_sequences > 0 else {}
     for world in worlds:
         classes = json.loads((data[world] / "dataset.json").read_text())["classes"]
         results["worlds"][world] = {"data": str(data[world]), "classes": [c["name"] for c in classes],
                                     "rows": {r[0]: [] for r in ROWS}, "curves": {}}
+        if world in test:
+            results["worlds"][world]["test"] = {"data": str(test[world]), "rows": {r[0]: [] for r in ROWS}}
     # seeds outermost: after each seed every world has a complete set of runs, so an experiment
     # stopped early still reports (rerun with the seeds that finished)
     for seed in seeds:
@@ -110,6 +133,9 @@ def run_experiment(out: Path, worlds: list[str], seeds: list[int], frames: int, 
                 entry["curves"].setdefault(name, []).append(_curve(runs[name] / "metrics.jsonl"))
             for row, name, ckpt, agents in ROWS:
                 entry["rows"][row].append(evaluate_row(runs[name], ckpt, data[world], agents, batch))
+                if world in test:
+                    entry["test"]["rows"][row].append(evaluate_row(runs[name], ckpt, test[world], agents, batch,
+                                                                   split="all"))
     results["elapsed_s"] = time.time() - started
     from caml_seg.metrics import json_safe
 
@@ -139,10 +165,25 @@ def _fmt(ms: tuple[float, float]) -> str:
     return f"{100 * m:.1f}" if math.isnan(s) else f"{100 * m:.1f} ± {100 * s:.1f}"
 
 
-def summary(results: dict) -> dict:
-    """Row → world → (mean, std) of mIoU over seeds."""
+def _rows(results: dict, world: str, split: str) -> dict:
+    entry = results["worlds"][world]
+    return entry["test"]["rows"] if split == "test" else entry["rows"]
+
+
+def has_test(results: dict) -> bool:
+    return all("test" in e for e in results["worlds"].values())
+
+
+def main_split(results: dict) -> str:
+    """The split the headline table, margins, plots and per-class tables use: ``test`` when every
+    world has the held-out test set, else ``val``."""
+    return "test" if has_test(results) else "val"
+
+
+def summary(results: dict, split: str = "val") -> dict:
+    """Row → world → (mean, std) of mIoU over seeds, on the validation or the held-out test set."""
     return {
-        row: {w: _mean_std([r["miou"] for r in results["worlds"][w]["rows"][row]]) for w in results["worlds"]}
+        row: {w: _mean_std([r["miou"] for r in _rows(results, w, split).get(row, [])]) for w in results["worlds"]}
         for row, *_ in ROWS
     }
 
@@ -154,7 +195,8 @@ def write_plots(results: dict, folder: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     folder.mkdir(parents=True, exist_ok=True)
-    s = summary(results)
+    split = main_split(results)
+    s = summary(results, split)
     worlds = list(results["worlds"])
     fig, ax = plt.subplots(figsize=(9, 4.2))
     width = 0.8 / len(worlds)
@@ -164,7 +206,7 @@ def write_plots(results: dict, folder: Path) -> list[Path]:
         ax.bar([i + k * width for i in range(len(ROWS))], means, width, yerr=stds, capsize=3, label=w)
     ax.set_xticks([i + width * (len(worlds) - 1) / 2 for i in range(len(ROWS))])
     ax.set_xticklabels([r[0] for r in ROWS], rotation=25, ha="right", fontsize=8)
-    ax.set_ylabel("validation mIoU (%)")
+    ax.set_ylabel(("held-out test" if split == "test" else "validation") + " mIoU (%)")
     ax.set_title(f"mIoU, mean ± std over seeds {results['seeds']}")
     ax.legend()
     fig.tight_layout()
@@ -197,25 +239,41 @@ def _savefig_atomic(fig, path: Path) -> None:
     write_bytes_atomic(path, buf.getvalue())
 
 
-def write_report(results: dict, path: Path, command: str) -> None:
-    s = summary(results)
-    worlds = list(results["worlds"])
-    lines = ["# Results on the synthetic worlds", "",
-             "Generated by `caml-seg experiment` (do not edit above the discussion mark; rerun instead).", "",
-             f"Command: `{command}`", "",
-             f"Settings: {json.dumps(results['settings'])}; seeds {results['seeds']}; "
-             f"wall time {results['elapsed_s'] / 60:.0f} min.", "",
-             "Validation mIoU (%), " + ("mean ± std over seeds" if len(results["seeds"]) > 1 else
-                                        "one seed (no std)") + ", dataset-level confusion matrix (ignore = 255).", "",
-             "| method | " + " | ".join(worlds) + " | paper (indoor / outdoor) |",
-             "|---|" + "---:|" * len(worlds) + "---:|"]
+def _table(s: dict, worlds: list[str]) -> list[str]:
     paper_of = {"FCN (ground RGB)": "fcn", "AML (ground RGB-D → RGB)": "aml", "CAML": "caml",
                 "Pre-fusion CAML": "prefusion"}
+    lines = ["| method | " + " | ".join(worlds) + " | paper (indoor / outdoor) |",
+             "|---|" + "---:|" * len(worlds) + "---:|"]
     for row, *_ in ROWS:
         p = PAPER.get(paper_of.get(row, ""))
         lines.append(f"| {row} | " + " | ".join(_fmt(s[row][w]) for w in worlds)
                      + f" | {f'{p[0]} / {p[1]}' if p else '–'} |")
-    lines += ["", "Margins (mIoU points, ours vs the paper's):", "",
+    return lines
+
+
+def write_report(results: dict, path: Path, command: str) -> None:
+    split = main_split(results)
+    s = summary(results, split)
+    worlds = list(results["worlds"])
+    seeds = "mean ± std over seeds" if len(results["seeds"]) > 1 else "one seed (no std)"
+    lines = ["# Results on the synthetic worlds", "",
+             "Generated by `caml-seg experiment` (do not edit above the discussion mark; rerun instead).", "",
+             f"Command: `{command}`", "",
+             f"Settings: {json.dumps(results['settings'])}; seeds {results['seeds']}; "
+             f"wall time {results['elapsed_s'] / 60:.0f} min.", ""]
+    if split == "test":
+        sizes = ", ".join(f"{w}: `{Path(results['worlds'][w]['test']['data']).name}`" for w in worlds)
+        lines += [f"**Held-out test worlds** ({sizes}; generated with data seed "
+                  f"{results['settings'].get('data_seed', 0)} + {TEST_SEED_OFFSET}, never trained or validated on, "
+                  f"every frame): mIoU (%), {seeds}, dataset-level confusion matrix (ignore = 255).", ""]
+    else:
+        lines += [f"Validation mIoU (%), {seeds}, dataset-level confusion matrix (ignore = 255).", ""]
+    lines += _table(s, worlds)
+    if split == "test":
+        lines += ["", f"Validation mIoU (%) (the last training sequence of each world, as in training), {seeds}:", "",
+                  *_table(summary(results, "val"), worlds)]
+    where = "held-out test worlds" if split == "test" else "validation"
+    lines += ["", f"Margins (mIoU points, {where}, ours vs the paper's):", "",
               "| comparison | " + " | ".join(worlds) + " | paper indoor / outdoor |",
               "|---|" + "---:|" * len(worlds) + "---:|"]
     for a, b, pa, pb in (("CAML", "AML (ground RGB-D → RGB)", "caml", "aml"),
@@ -228,12 +286,13 @@ def write_report(results: dict, path: Path, command: str) -> None:
     lines += ["", "![mIoU per method](results_bar.png)", "", "![training curves](results_curves.png)", ""]
     for w in worlds:
         names = results["worlds"][w]["classes"]
-        lines += [f"## Per-class IoU (%), {w}, mean over seeds", "",
+        rows = _rows(results, w, split)
+        lines += [f"## Per-class IoU (%), {w}, {where}, mean over seeds", "",
                   "| class | " + " | ".join(r[0] for r in ROWS) + " |", "|---|" + "---:|" * len(ROWS)]
         for c, cname in enumerate(names):
             cells = []
             for row, *_ in ROWS:
-                vals = [r["iou"][c] for r in results["worlds"][w]["rows"][row]]
+                vals = [r["iou"][c] for r in rows.get(row, [])]
                 cells.append(_fmt(_mean_std(vals)).split(" ±")[0])
             if any(cell != "–" for cell in cells):  # classes of the other world never occur here
                 lines.append(f"| {cname} | " + " | ".join(cells) + " |")
@@ -259,13 +318,18 @@ def main_cli(args) -> int:
     if not seeds:
         raise UsageError("--seeds is empty")
     command = "caml-seg " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["experiment"] else "caml-seg experiment"
+    if args.test_sequences < 0:
+        raise UsageError(f"--test-sequences must be 0 or more, got {args.test_sequences}")
     results = run_experiment(Path(args.out), worlds, seeds, args.frames, args.sequences, args.gen_size,
-                             args.preset, list(args.overrides), data_seed=args.data_seed, progress=not args.quiet)
+                             args.preset, list(args.overrides), data_seed=args.data_seed, progress=not args.quiet,
+                             test_sequences=args.test_sequences)
     report = Path(args.results)
     write_plots(results, report.parent)
     write_report(results, report, command)
-    s = summary(results)
-    print("\nmIoU (%), mean ± std over seeds")
+    split = main_split(results)
+    s = summary(results, split)
+    print(f"\nmIoU (%) on the {'held-out test worlds' if split == 'test' else 'validation sequences'}, "
+          "mean ± std over seeds")
     for row, *_ in ROWS:
         print(f"  {row:42s} " + "  ".join(f"{w}: {_fmt(s[row][w]):>12s}" for w in results["worlds"]))
     print(f"wrote {report} and {Path(args.out) / 'results.json'}")

@@ -35,3 +35,58 @@ def test_report_table_margins_and_kept_discussion(tmp_path):
     assert "| sky |" not in text  # a class that never occurs (NaN everywhere) gets no row
     assert "| floor | 30.0 |" in text
     assert text.rstrip().endswith("my analysis") and "old" not in text.split(DISCUSSION_MARK)[0]
+
+
+def test_held_out_test_set_heads_the_report_and_validation_follows(tmp_path):
+    from caml_seg.experiment import main_split
+
+    res = fake_results()
+    world = res["worlds"]["indoor"]
+    assert main_split(res) == "val"
+    # test figures 0.10 above the validation ones
+    world["test"] = {"data": "datasets/exp-indoor-f60x6-s96-seed1000",
+                     "rows": {row: [{"miou": r["miou"] + 0.10, "iou": [r["iou"][0] + 0.10, math.nan]} for r in rs]
+                              for row, rs in world["rows"].items()}}
+    res["settings"]["data_seed"] = 0
+    assert main_split(res) == "test"
+    s = summary(res, "test")
+    k = [r[0] for r in ROWS].index("CAML")
+    assert abs(s["CAML"]["indoor"][0] - (0.55 + k / 100)) < 1e-12
+    path = tmp_path / "results.md"
+    write_report(res, path, "caml-seg experiment")
+    text = path.read_text()
+    head, val = text.split("Validation mIoU", 1)
+    assert "**Held-out test worlds**" in head and "exp-indoor-f60x6-s96-seed1000" in head
+    assert f"| CAML | {100 * (0.55 + k / 100):.1f} ± 7.1 |" in head  # test figures first
+    assert f"| CAML | {100 * (0.45 + k / 100):.1f} ± 7.1 |" in val.split("Margins")[0]  # then validation
+    assert "| floor | 40.0 |" in text  # per-class tables from the test set (0.3 + 0.1)
+
+
+def test_a_tiny_experiment_end_to_end(tmp_path, monkeypatch):
+    """`caml-seg experiment` on a tiny indoor world: every row is evaluated on the validation
+    sequence and on a held-out test world generated with data seed + 1000; the control row is
+    what `eval --matrix --control` says for the same run and data."""
+    import json
+
+    from caml_seg.cli import main
+    from caml_seg.experiment import TEST_SEED_OFFSET
+
+    monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
+    out, report = tmp_path / "runs", tmp_path / "results.md"
+    assert main(["experiment", "--worlds", "indoor", "--seeds", "0", "--frames", "6", "--sequences", "2",
+                 "--test-sequences", "1", "--gen-size", "64", "--out", str(out), "--results", str(report), "--quiet",
+                 "epochs=1", "size=64", "batch_size=4", "progress=false"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    world = res["worlds"]["indoor"]
+    test_info = json.loads((tmp_path / "data" / "exp-indoor-f6x1-s64-seed1000" / "dataset.json").read_text())
+    assert test_info["meta"]["seed"] == TEST_SEED_OFFSET and world["test"]["data"].endswith("seed1000")
+    for split in (world["rows"], world["test"]["rows"]):
+        assert set(split) == {r[0] for r in ROWS}
+        assert all(len(v) == 1 and 0.0 <= v[0]["miou"] <= 1.0 for v in split.values())
+    assert "**Held-out test worlds**" in report.read_text()
+
+    assert main(["eval", str(out / "indoor" / "seed0" / "caml"), "--data", world["test"]["data"], "--matrix",
+                 "--control", "--quiet", "--json", str(tmp_path / "m.json")]) == 0
+    control = json.loads((tmp_path / "m.json").read_text())["rows"][1]
+    assert control["control"] == "aerial inputs from another frame"
+    assert abs(world["test"]["rows"]["CAML student, drone from another frame"][0]["miou"] - control["miou"]) < 1e-12

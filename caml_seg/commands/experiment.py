@@ -27,6 +27,9 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument("--sequences", type=int, default=5, help="sequences per world (default: 5; the last validates)")
     p.add_argument("--gen-size", type=int, default=128, help="rendered image side (default: 128)")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the generated worlds (default: 0)")
+    p.add_argument("--test-sequences", type=int, default=6,
+                   help="sequences of held-out test worlds (data seed + 1000) every row is also evaluated on; "
+                        "the headline table uses them (0 = validation only; default: %(default)s)")
     p.add_argument("--preset", choices=["default", "paper"], default="default", help="training preset")
     p.add_argument("--out", default="runs/experiment", help="folder for all runs (default: runs/experiment)")
     p.add_argument("--results", default="docs/results.md", help="markdown report (default: docs/results.md)")
