@@ -2,7 +2,9 @@
 
 ``weight`` (optional, (C,)) weighs each pixel's cross-entropy by its true class, normalised by the
 sum of the weights of the counted pixels (PyTorch's and mmsegmentation's ``class_weight``); with
-no weight every counted pixel weighs 1. The distillation term is never class-weighted.
+no weight every counted pixel weighs 1. The distillation term is class-weighted the same way only
+when asked (``kd_loss(..., weight_kd=True)``, config ``kd_class_weights``): at α = 0.9 it carries 90 %
+of the student's loss, so weighting the CE term alone leaves rare classes nearly unweighted.
 """
 
 from __future__ import annotations
@@ -33,12 +35,13 @@ def cross_entropy(logits: torch.Tensor, target: torch.Tensor, ignore_index: int 
 
 def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, target: torch.Tensor,
             temperature: float = 4.0, alpha: float = 0.9, ignore_index: int = IGNORE_INDEX,
-            weight: torch.Tensor | None = None) -> torch.Tensor:
+            weight: torch.Tensor | None = None, weight_kd: bool = False) -> torch.Tensor:
     """``(1-α)·CE(target, S) + α·T²·KL(softmax(T_logits/T) ‖ softmax(S_logits/T))``.
 
     Both terms are averaged over the pixels whose label is not ignored (the KL summed over
     classes at each pixel). The teacher is not differentiated. Logits are (B, C, H, W),
-    ``target`` (B, H, W) int64. ``weight`` class-weighs the CE term only (module docstring).
+    ``target`` (B, H, W) int64. ``weight`` class-weighs the CE term, and with ``weight_kd`` the
+    KL term too (each pixel's KL times its true class's weight, over the sum of those weights).
     """
     valid = target != ignore_index
     n = valid.sum()
@@ -50,5 +53,9 @@ def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, target: 
     log_ps = F.log_softmax(s / temperature, dim=1)
     log_pt = F.log_softmax(t / temperature, dim=1)
     kl = (log_pt.exp() * (log_pt - log_ps)).sum(dim=1)  # (B, H, W)
-    kl = (kl * valid).sum() / n
+    if weight is not None and weight_kd:
+        w = weight.to(kl)[target.clamp(0, weight.numel() - 1)] * valid
+        kl = (kl * w).sum() / w.sum().clamp(min=torch.finfo(kl.dtype).tiny)
+    else:
+        kl = (kl * valid).sum() / n
     return (1.0 - alpha) * ce + alpha * temperature**2 * kl

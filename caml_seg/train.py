@@ -587,7 +587,8 @@ class Stage:
             with torch.no_grad():
                 t_logits = self.teacher(batch["inputs"], batch["present"])
             return kd_loss(logits, t_logits, batch["label"], temperature=self.cfg["temperature"],
-                           alpha=self.cfg["alpha"], weight=self.class_weight)
+                           alpha=self.cfg["alpha"], weight=self.class_weight,
+                           weight_kd=bool(self.cfg["kd_class_weights"]))
 
     def step(self, batch: dict) -> tuple[float, int]:
         """One optimisation step on a collated batch; returns (loss, frames)."""

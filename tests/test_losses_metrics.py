@@ -141,6 +141,25 @@ def test_class_weighted_cross_entropy_matches_hand_computation():
     assert float(weighted - plain) == pytest.approx(0.5 * (expected - sum(ce) / 3), rel=1e-5)
 
 
+def test_class_weighted_distillation_term_matches_hand_computation():
+    # student logits as above, teacher uniform over 2 classes, T = 1, alpha = 1: the loss is the
+    # KL term alone, KL(u || softmax(s)) = -log 2 - (log p0 + log p1) / 2 per pixel
+    logits = torch.tensor([[[[2.0, 0.0, 1.0, 5.0]], [[0.0, 0.0, 3.0, 5.0]]]])
+    target = torch.tensor([[[0, 0, 1, 255]]])
+    t = torch.zeros_like(logits)
+
+    def kl(a, b):
+        lse = math.log(math.exp(a) + math.exp(b))
+        return -math.log(2.0) - ((a - lse) + (b - lse)) / 2
+
+    k = [kl(2.0, 0.0), kl(0.0, 0.0), kl(1.0, 3.0)]
+    w = torch.tensor([1.0, 4.0])
+    got = kd_loss(logits, t, target, temperature=1.0, alpha=1.0, weight=w, weight_kd=True)
+    assert float(got) == pytest.approx((k[0] + k[1] + 4 * k[2]) / 6, rel=1e-6)
+    unweighted = kd_loss(logits, t, target, temperature=1.0, alpha=1.0, weight=w)
+    assert float(unweighted) == pytest.approx(sum(k) / 3, rel=1e-6)
+
+
 def test_class_weights_from_label_frequencies():
     from caml_seg.train import class_weights
 

@@ -33,6 +33,7 @@ class_weights: none      # none | median_freq | inv_sqrt: weigh each pixel's cro
 teacher: null            # an existing teacher.pt: skip the teacher stage (also --teacher)
 temperature: 4.0
 alpha: 0.9
+kd_class_weights: false  # weigh the distillation term by class_weights too (by each pixel's true class)
 agent_dropout: 0.0       # chance per sample to drop the aerial robot in training (single-robot robustness)
 input_dropout: 0.0       # student stage: chance per sample to see a random proper subset of its inputs
                          # (always with the ground RGB) instead of all: one student for every test-time subset
