@@ -179,7 +179,7 @@ def run_cli(args) -> int:
 
 def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = None, batch_size: int = 16,
                     device: str = "auto", progress: bool = True, skip_bad: bool = False,
-                    control: bool = False) -> tuple[list[dict], dict, object]:
+                    control: bool = False, subsets: list | None = None) -> tuple[list[dict], dict, object]:
     """Evaluate a model under every input subset it supports (:mod:`caml_seg.input_subsets`).
 
     The frames are decoded once (into a :class:`~caml_seg.data.torch_dataset.FrameCache`) and
@@ -188,7 +188,8 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
     "name": ..., **metrics}``. ``skip_bad`` as in :func:`evaluate` (every row then leaves out the
     same frames). ``control``: a second row, full inputs but the aerial robot's from another frame
     (:class:`~caml_seg.data.torch_dataset.AgentFromOtherFrame`), tells whether the model uses
-    what the drone sees.
+    what the drone sees. ``subsets``: evaluate only these input subsets (default: every supported
+    one; ``[]`` with ``control`` gives the control row alone).
     """
     from caml_seg.data.torch_dataset import AgentFromOtherFrame, FrameCache, SegmentationDataset, SkipLog
     from caml_seg.input_subsets import mask_present, subset_name, supported_subsets
@@ -209,7 +210,7 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
             yield {**batch, "present": mask_present(batch["present"], subset)}
 
     rows = []
-    for subset in supported_subsets(info["inputs"]):
+    for subset in supported_subsets(info["inputs"]) if subsets is None else subsets:
         result = evaluate_model(model, masked(subset), info["num_classes"], dev, progress=progress, skips=ds.skips)
         rows.append({"inputs": [list(x) for x in subset], "name": subset_name(subset), **result})
     if control:
@@ -222,7 +223,7 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
                               shuffle=False, device=dev)
         result = evaluate_model(model, swapped, info["num_classes"], dev, progress=progress, skips=ds.skips)
         full = supported_subsets(info["inputs"])[0]
-        rows.insert(1, {"inputs": [list(x) for x in full], "control": "aerial inputs from another frame",
+        rows.insert(min(1, len(rows)), {"inputs": [list(x) for x in full], "control": "aerial inputs from another frame",
                         "name": subset_name(full) + " (aerial from another frame)", **result})
     return rows, info, ds
 

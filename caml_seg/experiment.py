@@ -90,8 +90,8 @@ def evaluate_row(run_dir: Path, ckpt: str, data: Path, agents, batch_size: int, 
 
     if agents == "control":
         rows, _info, _ds = evaluate_matrix(run_dir / ckpt, data, split=split, batch_size=batch_size, progress=False,
-                                           control=True)
-        return {k: v for k, v in rows[1].items() if k not in ("inputs", "name", "control")}
+                                           control=True, subsets=[])
+        return {k: v for k, v in rows[0].items() if k not in ("inputs", "name", "control")}
     result, _info, _roles, _mods, _ds = evaluate(run_dir / ckpt, data, agents=agents, split=split,
                                                  batch_size=batch_size, workers=1, progress=False)
     return result
