@@ -137,10 +137,14 @@ def check_image(arr: np.ndarray, kind: str, path: str | Path) -> None:
         raise DataError(path, f"{kind} image has dtype {arr.dtype}, expected {np.dtype(dtype).name}")
 
 
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary sibling and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+def write_bytes_atomic(path: str | Path, data: bytes, make_parent: bool = True) -> None:
+    """Write ``data`` to ``path`` via a temporary sibling ``.NAME.tmpPID`` and a rename.
+    ``make_parent=False`` skips creating the folder (a caller writing many files into one)."""
+    path = os.fspath(path)
+    folder, name = os.path.split(path)
+    if make_parent and folder:
+        os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{name}.tmp{os.getpid()}")
     with open(tmp, "wb") as f:
         f.write(data)
     os.replace(tmp, path)
@@ -417,25 +421,16 @@ class DatasetWriter:
         return done
 
     def _write_image(self, sequence: str, agent: str, kind: str, clean: bool, file: str, data: bytes) -> None:
-        """``write_bytes_atomic`` for one image, with string paths and its folder made once per
-        writer: a frame writes eight files, and pathlib and mkdir calls had cost as much as a
-        PNG encode (``sim_worlds.benchmark --breakdown``)."""
+        """``write_bytes_atomic`` for one image, its folder made once per writer: a frame writes
+        eight files, and pathlib and mkdir calls per file had cost as much as a PNG encode
+        (``sim_worlds.benchmark --breakdown``)."""
         key = (sequence, agent, kind, clean)
         folder = self._folders.get(key)
         if folder is None:
             path = image_path(self.root, sequence, agent, kind, "x", clean).parent
             path.mkdir(parents=True, exist_ok=True)
             folder = self._folders[key] = str(path)
-        target = f"{folder}/{file}.png"
-        tmp = f"{folder}/.{file}.png.tmp{os.getpid()}"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
-        try:
-            view = memoryview(data)
-            while view:
-                view = view[os.write(fd, view):]
-        finally:
-            os.close(fd)
-        os.replace(tmp, target)
+        write_bytes_atomic(f"{folder}/{file}.png", data, make_parent=False)
 
     def done_indices(self, sequence: str) -> set[int]:
         """Indices of the frames of ``sequence`` that are complete on disk."""
