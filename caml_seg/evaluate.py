@@ -13,19 +13,21 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from caml_seg import precision
 from caml_seg.data.format import write_json_atomic
 from caml_seg.errors import DataError, UsageError
 
 
-def evaluate_model(model, loader, num_classes: int, device, channels_last: bool = False, amp: bool = False,
+def evaluate_model(model, loader, num_classes: int, device, channels_last: bool = False, dtype=None,
                    progress: bool = True, skips=None) -> dict:
     """Confusion-matrix metrics of ``model`` over every batch of ``loader`` (see :func:`confusion_matrix`)."""
-    return confusion_matrix(model, loader, num_classes, device, channels_last, amp, progress, skips).compute()
+    return confusion_matrix(model, loader, num_classes, device, channels_last, dtype, progress, skips).compute()
 
 
-def confusion_matrix(model, loader, num_classes: int, device, channels_last: bool = False, amp: bool = False,
+def confusion_matrix(model, loader, num_classes: int, device, channels_last: bool = False, dtype=None,
                      progress: bool = True, skips=None):
-    """The :class:`~caml_seg.metrics.ConfusionMatrix` of ``model``'s predictions over ``loader``.
+    """The :class:`~caml_seg.metrics.ConfusionMatrix` of ``model``'s predictions over ``loader``,
+    computed under autocast to ``dtype`` (None: fp32; see :mod:`caml_seg.precision`).
 
     Frames the batches skipped for bad data are counted into ``skips`` (a
     :class:`~caml_seg.data.torch_dataset.SkipLog`; by default the loader's dataset's), or without
@@ -48,7 +50,7 @@ def confusion_matrix(model, loader, num_classes: int, device, channels_last: boo
             if not take_skips(batch, skips):
                 continue
             b = to_device(batch, device, channels_last)
-            with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
+            with precision.autocast(device, dtype):
                 logits = model(b["inputs"], b["present"])
             cm.update(logits.argmax(dim=1), b["label"])
     model.train(was_training)
@@ -83,8 +85,9 @@ def _split_list(value: str | None) -> list[str] | None:
     return items
 
 
-def _load_for_eval(checkpoint, data, split: str, device: str):
-    """The model, its info, the dataset's reader, the sequences of ``split`` and the device."""
+def _load_for_eval(checkpoint, data, split: str, device: str, amp: bool = True):
+    """The model, its info, the dataset's reader, the sequences of ``split``, the device and the
+    precision to evaluate in: ``(dtype, channels_last)`` (see :mod:`caml_seg.precision`)."""
     import yaml
 
     from caml_seg.data.format import DatasetReader
@@ -104,12 +107,18 @@ def _load_for_eval(checkpoint, data, split: str, device: str):
             sequences = cfg["run"]["split"][split]
         except (OSError, KeyError, TypeError):
             raise UsageError(f"--split {split} needs the run's config.yaml next to {info['path']}") from None
-    return model, info, reader, sequences, dev
+    dtype = precision.autocast_dtype(dev, amp)
+    channels_last = precision.use_channels_last(dev, True, dtype)
+    if channels_last:
+        import torch
+
+        model = model.to(memory_format=torch.channels_last)
+    return model, info, reader, sequences, dev, (dtype, channels_last)
 
 
 def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all", size: int | None = None,
              batch_size: int = 16, workers: int = 1, device: str = "auto", progress: bool = True,
-             skip_bad: bool = False):
+             skip_bad: bool = False, amp: bool = True):
     """Evaluate a run folder or checkpoint on ``data``; returns ``(result, info, agents, modalities,
     dataset)``.
 
@@ -117,13 +126,14 @@ def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all",
     ``modalities``: modality names (default: every one the model uses). ``split``: ``all``
     frames of the dataset, or the ``train``/``val`` sequences recorded in the run's config.yaml.
     ``skip_bad``: frames with bad files are skipped and counted in ``dataset.skips`` instead of
-    stopping the evaluation with a DataError.
+    stopping the evaluation with a DataError. ``amp``: as the training config's (bf16 autocast on
+    a CPU or GPU that has it; False: fp32).
     """
     from caml_seg.data.format import MODALITIES
     from caml_seg.data.torch_dataset import SegmentationDataset, SkipLog, resolve_roles
     from caml_seg.train import make_loader
 
-    model, info, reader, sequences, dev = _load_for_eval(checkpoint, data, split, device)
+    model, info, reader, sequences, dev, (dtype, cl) = _load_for_eval(checkpoint, data, split, device, amp)
     model_roles = list(dict.fromkeys(r for r, _ in info["inputs"]))
     model_mods = list(dict.fromkeys(m for _, m in info["inputs"]))
     roles = model_roles if agents is None else resolve_roles(reader, agents)
@@ -145,7 +155,7 @@ def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all",
         raise UsageError(f"{reader.root} has no labelled frames to evaluate on")
     cfg = {"batch_size": batch_size, "workers": workers, "seed": 0}
     result = evaluate_model(model, make_loader(ds, cfg, shuffle=False, device=dev), info["num_classes"], dev,
-                            progress=progress)
+                            channels_last=cl, dtype=dtype, progress=progress)
     return result, info, roles, mods, ds
 
 
@@ -156,7 +166,7 @@ def run_cli(args) -> int:
     result, info, roles, mods, ds = evaluate(
         args.checkpoint, args.data, agents=_split_list(args.agents), modalities=_split_list(args.modalities),
         split=args.split, size=args.size, batch_size=args.batch_size, workers=args.workers, device=args.device,
-        progress=not args.quiet, skip_bad=args.skip_bad,
+        progress=not args.quiet, skip_bad=args.skip_bad, amp=args.amp,
     )
     skips = ds.skips
     frames = len(ds) if skips is None else sum(ds.frame_key(i) not in skips for i in range(len(ds)))
@@ -179,7 +189,8 @@ def run_cli(args) -> int:
 
 def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = None, batch_size: int = 16,
                     device: str = "auto", progress: bool = True, skip_bad: bool = False,
-                    control: bool = False, subsets: list | None = None) -> tuple[list[dict], dict, object]:
+                    control: bool = False, subsets: list | None = None,
+                    amp: bool = True) -> tuple[list[dict], dict, object]:
     """Evaluate a model under every input subset it supports (:mod:`caml_seg.input_subsets`).
 
     The frames are decoded once (into a :class:`~caml_seg.data.torch_dataset.FrameCache`) and
@@ -195,7 +206,7 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
     from caml_seg.input_subsets import mask_present, subset_name, supported_subsets
     from caml_seg.train import cache_into_memory, make_loader
 
-    model, info, _reader, sequences, dev = _load_for_eval(checkpoint, data, split, device)
+    model, info, _reader, sequences, dev, (dtype, cl) = _load_for_eval(checkpoint, data, split, device, amp)
     roles = list(dict.fromkeys(r for r, _ in info["inputs"]))
     mods = list(dict.fromkeys(m for _, m in info["inputs"]))
     ds = SegmentationDataset(data, sequences=sequences, size=size or info["size"], roles=roles, modalities=mods,
@@ -211,7 +222,8 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
 
     rows = []
     for subset in supported_subsets(info["inputs"]) if subsets is None else subsets:
-        result = evaluate_model(model, masked(subset), info["num_classes"], dev, progress=progress, skips=ds.skips)
+        result = evaluate_model(model, masked(subset), info["num_classes"], dev, channels_last=cl, dtype=dtype,
+                                progress=progress, skips=ds.skips)
         rows.append({"inputs": [list(x) for x in subset], "name": subset_name(subset), **result})
     if control:
         if "aerial" not in roles:
@@ -221,7 +233,8 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
             raise UsageError("--control needs at least two frames to pair each with another")
         swapped = make_loader(AgentFromOtherFrame(ds, "aerial"), {"batch_size": batch_size, "workers": 1, "seed": 0},
                               shuffle=False, device=dev)
-        result = evaluate_model(model, swapped, info["num_classes"], dev, progress=progress, skips=ds.skips)
+        result = evaluate_model(model, swapped, info["num_classes"], dev, channels_last=cl, dtype=dtype,
+                                progress=progress, skips=ds.skips)
         full = supported_subsets(info["inputs"])[0]
         rows.insert(min(1, len(rows)), {"inputs": [list(x) for x in full], "control": "aerial inputs from another frame",
                         "name": subset_name(full) + " (aerial from another frame)", **result})
@@ -246,7 +259,7 @@ def run_matrix_cli(args) -> int:
     from caml_seg.metrics import json_safe
     rows, info, ds = evaluate_matrix(args.checkpoint, args.data, split=args.split, size=args.size,
                                      batch_size=args.batch_size, device=args.device, progress=not args.quiet,
-                                     skip_bad=args.skip_bad, control=args.control)
+                                     skip_bad=args.skip_bad, control=args.control, amp=args.amp)
     skips = ds.skips
     frames = len(ds) if skips is None else sum(ds.frame_key(i) not in skips for i in range(len(ds)))
     if frames == 0:

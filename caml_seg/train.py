@@ -3,7 +3,8 @@
 ``train(config)`` runs a whole variant into a run folder::
 
     <run>/config.yaml      every resolved setting, the split and the dataset actually used
-    <run>/teacher.pt       best teacher (by validation mIoU); teacher_last.pt: last, for --resume
+    <run>/teacher.pt       best teacher (by validation mIoU); teacher_last.pt: for --resume (written
+                           every checkpoint_every epochs / checkpoint_minutes, and after the last epoch)
     <run>/student.pt       best student (the deployed model);  student_last.pt likewise
     <run>/metrics.jsonl    one line per epoch and stage
     <run>/eval.json        the best student on the validation split (caml_seg.evaluate)
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import yaml
 
-from caml_seg import distributed
+from caml_seg import distributed, precision
 from caml_seg.errors import DataError, UsageError
 from caml_seg.input_subsets import drop_inputs
 
@@ -150,6 +151,10 @@ def validate_config(cfg: dict) -> dict:
         raise UsageError(f"size must be at least 32 pixels (the encoder's stride), got {cfg['size']}")
     if cfg["workers"] < 0:
         raise UsageError(f"workers must be ≥ 0 (got {cfg['workers']})")
+    if cfg["checkpoint_every"] < 0:
+        raise UsageError(f"checkpoint_every must be ≥ 0 epochs (0: by time only), got {cfg['checkpoint_every']}")
+    if cfg["checkpoint_minutes"] < 0:
+        raise UsageError(f"checkpoint_minutes must be ≥ 0 (0: by epochs only), got {cfg['checkpoint_minutes']}")
     if cfg["cache_gb"] < 0:
         raise UsageError(f"cache_gb must be ≥ 0 (got {cfg['cache_gb']})")
     if not cfg["lr"] > 0:
@@ -501,7 +506,9 @@ class Stage:
             depth_max=cfg["depth_max"], pretrained=cfg["pretrained"],
             inputs=stage_inputs(cfg["variant"], name, student_depth=True) if custom else None,
         ).to(device)
-        self.channels_last = device.type == "cuda" and cfg["channels_last"]
+        # mixed precision and memory format: caml_seg.precision decides for every command alike
+        self.amp_dtype = precision.autocast_dtype(device, cfg["amp"])
+        self.channels_last = precision.use_channels_last(device, cfg["channels_last"], self.amp_dtype)
         if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         # self.model is the bare model (checkpoints, evaluation); self.net what the training step
@@ -517,9 +524,7 @@ class Stage:
         self.optimizer = make_adam(self.model.parameters(), cfg)
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=max(1, self.epochs),
                                                                     eta_min=cfg["min_lr"])
-        self.amp = device.type == "cuda" and cfg["amp"]
-        self.amp_dtype = torch.bfloat16 if self.amp and torch.cuda.is_bf16_supported() else torch.float16
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp and self.amp_dtype == torch.float16)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=precision.needs_grad_scaler(device, self.amp_dtype))
         self.dropout_gen = torch.Generator()
         self.augment_gen = torch.Generator()
         self.train_loader = make_loader(train_ds, cfg, shuffle=True, device=device, shard=True)
@@ -529,10 +534,15 @@ class Stage:
         self.best = -math.inf
         self.last_path = run_dir / f"{name}_last.pt"
         self.best_path = run_dir / f"{name}.pt"
+        self.pending_best = None  # the best epoch's checkpoint, held in memory until the next save
 
     # checkpoints --------------------------------------------------------------------------
 
-    def checkpoint(self, epoch: int, val_miou: float, full: bool, metrics: dict | None = None) -> dict:
+    def checkpoint(self, epoch: int, val_miou: float, full: bool, metrics: dict | None = None,
+                   copy: bool = False) -> dict:
+        """The stage's checkpoint: weights and what loading needs; ``full`` adds the optimiser,
+        schedule and scaler state that ``--resume`` needs. ``copy``: tensors that training will not
+        change afterwards (to hold in memory)."""
         ckpt = {
             "build": dict(self.model.build_args),
             "inputs": [list(x) for x in self.model.inputs],
@@ -542,7 +552,7 @@ class Stage:
             "epochs": self.epochs,
             "val_miou": None if math.isnan(val_miou) else float(val_miou),
             "best_val_miou": None if self.best == -math.inf else float(self.best),
-            "state_dict": {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()},
+            "state_dict": {k: v.detach().to("cpu", copy=copy).contiguous() for k, v in self.model.state_dict().items()},
         }
         if full:
             ckpt["optimizer"] = self.optimizer.state_dict()
@@ -580,15 +590,18 @@ class Stage:
         present = drop_agents(batch["present"], self.cfg["agent_dropout"], self.dropout_gen)
         if self.name == "student":
             present = drop_inputs(present, self.model.inputs, self.cfg["input_dropout"], self.dropout_gen)
-        with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp):
+        # the networks run under autocast; the losses (log-softmax, the KD's KL at temperature T)
+        # are computed in fp32 from fp32 logits
+        with precision.autocast(self.device, self.amp_dtype):
             logits = self.net(batch["inputs"], present)
-            if self.teacher is None:
-                return cross_entropy(logits, batch["label"], weight=self.class_weight)
-            with torch.no_grad():
-                t_logits = self.teacher(batch["inputs"], batch["present"])
-            return kd_loss(logits, t_logits, batch["label"], temperature=self.cfg["temperature"],
-                           alpha=self.cfg["alpha"], weight=self.class_weight,
-                           weight_kd=bool(self.cfg["kd_class_weights"]))
+            if self.teacher is not None:
+                with torch.no_grad():
+                    t_logits = self.teacher(batch["inputs"], batch["present"])
+        if self.teacher is None:
+            return cross_entropy(logits.float(), batch["label"], weight=self.class_weight)
+        return kd_loss(logits.float(), t_logits.float(), batch["label"], temperature=self.cfg["temperature"],
+                       alpha=self.cfg["alpha"], weight=self.class_weight,
+                       weight_kd=bool(self.cfg["kd_class_weights"]))
 
     def step(self, batch: dict) -> tuple[float, int]:
         """One optimisation step on a collated batch; returns (loss, frames)."""
@@ -636,15 +649,24 @@ class Stage:
         dt = time.perf_counter() - t0
         return {"train_loss": total / max(frames, 1), "frames_per_s": frames / dt if dt > 0 else 0.0, "train_s": dt}
 
+    def save_due(self, epoch: int) -> bool:
+        """Whether the resumable state is written after ``epoch`` (1-based): at the stage's last
+        epoch, every ``checkpoint_every`` epochs, and once ``checkpoint_minutes`` have passed since
+        the last write."""
+        every, minutes = self.cfg["checkpoint_every"], self.cfg["checkpoint_minutes"]
+        return (epoch >= self.epochs or (every > 0 and epoch % every == 0)
+                or (minutes > 0 and time.monotonic() - self.saved_at >= 60.0 * minutes))
+
     def fit(self, metrics_path: Path) -> None:
         from caml_seg.models.checkpoint import save_checkpoint
 
+        self.saved_at = time.monotonic()
         for epoch in range(self.start_epoch, self.epochs):
             lr = self.optimizer.param_groups[0]["lr"]
             stats = self.train_epoch(epoch)
             t0 = time.perf_counter()
             cm = confusion(self.model, self.val_loader, len(self.classes), self.device,
-                           channels_last=self.channels_last, amp=self.amp)
+                           channels_last=self.channels_last, dtype=self.amp_dtype)
             val = cm.compute()
             val_s = time.perf_counter() - t0
             miou = val["miou"]
@@ -657,14 +679,20 @@ class Stage:
             _test_dump(self, epoch + 1, cm.matrix)
             if not distributed.is_main():
                 continue  # the others go on to the next epoch; its first step waits for rank 0
-            # best first, then last, then the metrics line: a kill before the last checkpoint
-            # resumes from the previous one and redoes this epoch exactly; a kill after it finds the
-            # line in the checkpoint (see train)
-            if improved or not self.best_path.exists():
-                save_checkpoint(self.checkpoint(epoch + 1, miou, full=False), self.best_path)
-            _test_kill(f"{self.name}:epoch:{epoch + 1}:before-last")
-            save_checkpoint(self.checkpoint(epoch + 1, miou, full=True, metrics=dict(line)), self.last_path)
-            _test_kill(f"{self.name}:epoch:{epoch + 1}:before-metrics")
+            if improved or (self.pending_best is None and not self.best_path.exists()):
+                self.pending_best = self.checkpoint(epoch + 1, miou, full=False, copy=True)
+            if self.save_due(epoch + 1):
+                # best first, then last, then the metrics line: a kill before the last checkpoint
+                # resumes from the previous one and redoes the epochs since exactly (their lines
+                # are dropped, see _resume_metrics); a kill after it finds the line in the
+                # checkpoint (see train)
+                if self.pending_best is not None:
+                    save_checkpoint(self.pending_best, self.best_path)
+                    self.pending_best = None
+                _test_kill(f"{self.name}:epoch:{epoch + 1}:before-last")
+                save_checkpoint(self.checkpoint(epoch + 1, miou, full=True, metrics=dict(line)), self.last_path)
+                self.saved_at = time.monotonic()
+                _test_kill(f"{self.name}:epoch:{epoch + 1}:before-metrics")
             line["checkpoint_s"] = time.perf_counter() - t0 - val_s
             _append_jsonl(metrics_path, line)
             if self.cfg["progress"]:
@@ -673,13 +701,13 @@ class Stage:
                       + ("  (best)" if improved else ""), flush=True)
 
 
-def confusion(model, loader, num_classes: int, device, channels_last: bool = False, amp: bool = False,
+def confusion(model, loader, num_classes: int, device, channels_last: bool = False, dtype=None,
               progress: bool = False):
     """The :class:`~caml_seg.metrics.ConfusionMatrix` of ``model`` over ``loader``, summed over the
     processes of a process group (each evaluating its shard, see make_loader's ``shard``)."""
     from caml_seg.evaluate import confusion_matrix
 
-    cm = confusion_matrix(model, loader, num_classes, device, channels_last, amp, progress,
+    cm = confusion_matrix(model, loader, num_classes, device, channels_last, dtype, progress,
                           skips=getattr(loader.dataset, "skips", None))
     distributed.all_reduce_sum(cm.matrix, device)
     return cm
@@ -799,8 +827,13 @@ def _train(cfg: dict, resume: bool, device) -> Path:
     val_ds = SegmentationDataset(data, sequences=split["val"], size=cfg["size"], roles=roles, modalities=mods,
                                  clean=cfg["clean"], cache=cache, skips=skips)
     cache_into_memory(cache, (val_ds,), cfg)
+    dtype = precision.autocast_dtype(device, cfg["amp"])
+    channels_last = precision.use_channels_last(device, cfg["channels_last"], dtype)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
     result = confusion(model, make_loader(val_ds, cfg, shuffle=False, device=device, shard=True),
-                       minfo["num_classes"], device, progress=cfg["progress"]).compute()
+                       minfo["num_classes"], device, channels_last=channels_last, dtype=dtype,
+                       progress=cfg["progress"]).compute()
     if not main:
         return run_dir
     write_eval(run_dir / "eval.json", result, minfo, agents=list(roles), modalities=list(mods),

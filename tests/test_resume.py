@@ -5,7 +5,9 @@ see caml_seg.train._test_kill) in the middle of teacher epoch 2, resumed and kil
 of student epoch 2, resumed and killed between the best and the last checkpoint of an epoch,
 resumed and killed between the last checkpoint and its metrics line, and resumed to the end.
 On CPU with a fixed seed its checkpoints (every tensor: weights, buffers, optimiser state),
-metrics.jsonl (timing apart) and eval.json equal those of a run that was never interrupted.
+metrics.jsonl (timing apart) and eval.json equal those of a run that was never interrupted. The
+runs train at the default precision (bf16 autocast on a CPU that has it): a resumed run redoes the
+same kernels on the same inputs, so it is exact in bf16 too.
 """
 
 from __future__ import annotations
@@ -27,8 +29,10 @@ STEPS_PER_EPOCH = 4  # 16 training frames of the tiny world, batch 4
 
 
 def _args(data, out, *extra):
+    # checkpoint_every=1: the resumable checkpoint after every epoch, so that every kill point is
+    # reached (by default it is written every checkpoint_minutes and after a stage's last epoch)
     return ["train", "--variant", "aml", "--data", str(data), "--out", str(out), "epochs=3", "size=32",
-            "batch_size=4", "threads=1", "workers=0", "progress=false", *extra]
+            "batch_size=4", "threads=1", "workers=0", "progress=false", "checkpoint_every=1", *extra]
 
 
 def _run(args, kill=None):
@@ -134,3 +138,43 @@ def test_an_epoch_does_not_depend_on_what_was_drawn_before_it():
              for r in range(4)}
     assert len(seeds) == 2 * 50 * len(STREAMS) * 4  # no two streams share a seed
     assert stream_seed(3, "student", 7, "augment") == stream_seed(3, "student", 7, "augment", rank=0)
+
+
+def test_sparse_checkpoints_resume_from_the_last_write(uninterrupted, tiny_dataset, tmp_path):
+    """With the resumable checkpoint written every 2nd epoch, a kill in epoch 3 loses epoch 3 only:
+    the resumed run restarts from epoch 2's checkpoint, drops epoch 3's partial record, and ends
+    exactly where the run that wrote it every epoch ends (how often it is saved changes nothing)."""
+    out = tmp_path / "sparse"
+    args = _args(tiny_dataset, out, "checkpoint_every=2")
+    # killed in the middle of teacher epoch 1, before any resumable checkpoint: nothing to resume from
+    _run(args, kill="teacher:step:2")
+    assert not (out / "teacher_last.pt").exists() and not (out / "teacher.pt").exists()
+    # restarted from scratch with --resume, killed in the middle of teacher epoch 3
+    _run(["train", "--out", str(out), "--resume"], kill=f"teacher:step:{2 * STEPS_PER_EPOCH + 2}")
+    assert _epoch(out / "teacher_last.pt") == 2
+    assert _epoch(out / "teacher.pt") <= 2  # the best checkpoint is written at the same moments
+    assert [x["epoch"] for x in _metrics(out)] == [1, 2]  # epoch 1's line, written without a checkpoint
+    _run(["train", "--out", str(out), "--resume"])
+    for name in CHECKPOINTS:
+        a = torch.load(uninterrupted / name, map_location="cpu", weights_only=True)
+        b = torch.load(out / name, map_location="cpu", weights_only=True)
+        assert_same(a, b, name)
+    for x, y in zip(_metrics(uninterrupted), _metrics(out), strict=True):
+        assert_same(x, y, f"metrics {x['stage']} {x['epoch']}")
+
+
+def test_checkpoint_cadence():
+    """``save_due``: every N epochs, after the minutes have passed, and always after the last epoch."""
+    import time as _time
+
+    from caml_seg.train import Stage
+
+    st = Stage.__new__(Stage)
+    st.epochs = 7
+    st.cfg = {"checkpoint_every": 3, "checkpoint_minutes": 0.0}
+    st.saved_at = _time.monotonic()
+    assert [e for e in range(1, 8) if st.save_due(e)] == [3, 6, 7]
+    st.cfg = {"checkpoint_every": 0, "checkpoint_minutes": 10.0}
+    assert [e for e in range(1, 8) if st.save_due(e)] == [7]
+    st.saved_at = _time.monotonic() - 601.0
+    assert st.save_due(1)

@@ -44,6 +44,9 @@ def register(subparsers):
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True,
+                   help="bf16 autocast where the CPU or GPU computes it natively, as in training "
+                        "(default; --no-amp: fp32)")
     p.add_argument("--skip-bad", action="store_true",
                    help="skip frames with bad files (corrupt PNG, wrong size, labels outside the class table, ...) "
                         "and report them at the end, instead of stopping at the first")

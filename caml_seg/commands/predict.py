@@ -27,6 +27,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--data", metavar="DIR", required=True, help="dataset folder")
     p.add_argument("--size", type=int, metavar="S", help="input side in pixels (default: the models' training size)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default auto)")
+    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True,
+                   help="bf16 autocast where the CPU or GPU computes it natively, as in training "
+                        "(default; --no-amp: fp32)")
     p.add_argument("--threads", type=int, metavar="N",
                    help="torch CPU threads (default: torch's choice); on a 2-core machine 1 leaves a core "
                         "to Rerun's writer (docs/viz.md)")
@@ -65,8 +68,11 @@ def run(args: argparse.Namespace) -> int:
         if args.threads < 1:
             raise UsageError(f"--threads must be at least 1, got {args.threads}")
         torch.set_num_threads(args.threads)
+    from caml_seg import precision
+
     device = select_device(args.device)
     models = load_models(args.checkpoints, load_info(args.data), device)
+    dtype = precision.autocast_dtype(device, args.amp)
     size = args.size
     if size is None:
         sizes = sorted({int(m.info["size"]) for m in models})
@@ -74,4 +80,5 @@ def run(args: argparse.Namespace) -> int:
             listed = ", ".join(f"{m.name} {m.info['size']}" for m in models)
             raise UsageError(f"the models were trained at different sizes ({listed}): choose one with --size")
         size = sizes[0]
-    return run_stream(args, dataset=args.data, models=models, size=size, device=device, title="predict")
+    return run_stream(args, dataset=args.data, models=models, size=size, device=device, dtype=dtype,
+                      title="predict")

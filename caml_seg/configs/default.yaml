@@ -50,8 +50,12 @@ workers: 1               # DataLoader worker processes (0 = load in the training
 cache_gb: 4.0            # decode the dataset once into RAM at the training size when it fits in this many GiB
                          # (training then reads memory, no workers); 0 = decode PNGs every epoch
 threads: null            # torch CPU threads; null = torch's default
-amp: true                # mixed precision on CUDA (ignored on CPU)
-channels_last: true      # channels_last memory format on CUDA (ignored on CPU)
+amp: true                # mixed precision: bf16 autocast on a CPU with AVX-512 BF16/AMX (else fp32, with a
+                         # notice), bf16 or fp16 on CUDA; false = fp32 everywhere (caml_seg/precision.py)
+channels_last: true      # NHWC memory format where it is faster: on CUDA, and on CPU under bf16
+checkpoint_every: 0      # also write the resumable <stage>_last.pt (weights + optimiser state) every N epochs
+checkpoint_minutes: 10.0 # ... and once this many minutes have passed since the last write; it is always
+                         # written after a stage's last epoch. --resume continues exactly from the last write.
 progress: true           # progress bars
 skip_bad: false          # skip frames with bad files (corrupt PNG, wrong size, bad labels, ...) and report them
                          # at the end, instead of stopping at the first (also --skip-bad)

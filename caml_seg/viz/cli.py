@@ -88,7 +88,8 @@ def model_names(paths: list[str]) -> list[str]:
 
 
 
-def run_stream(args, *, dataset: str, models=(), size: int | None = None, device="cpu", title: str) -> int:
+def run_stream(args, *, dataset: str, models=(), size: int | None = None, device="cpu", dtype=None,
+               title: str) -> int:
     """Open the sink, stream the frames, close; prints a summary. Shared by view and predict."""
     import rerun as rr
     from tqdm import tqdm
@@ -121,7 +122,7 @@ def run_stream(args, *, dataset: str, models=(), size: int | None = None, device
     try:
         with tqdm(total=total, unit="frame", desc=title, disable=args.quiet or None, file=sys.stderr) as bar:
             stats = stream(rec, reader, sequences, size=size, every=args.every, max_frames=args.max_frames,
-                           models=models, device=device, strips_dir=args.strips, point_stride=args.point_stride,
+                           models=models, device=device, dtype=dtype, strips_dir=args.strips, point_stride=args.point_stride,
                            progress=bar.update, skips=skips)
     except BaseException:
         if sink is not None:

@@ -99,15 +99,18 @@ def log_frame(rec, frame: Frame, preds: dict, errors: dict, mious: dict, running
     return shown
 
 
-def predict(models: Sequence[NamedModel], frame: Frame, size: int, device) -> dict[str, np.ndarray]:
-    """model name → (S, S) uint8 class ids for the ego robot's view."""
+def predict(models: Sequence[NamedModel], frame: Frame, size: int, device, dtype=None) -> dict[str, np.ndarray]:
+    """model name → (S, S) uint8 class ids for the ego robot's view, computed under autocast to
+    ``dtype`` (None: fp32; see caml_seg.precision)."""
     import torch
+
+    from caml_seg import precision
 
     batch = model_batch(frame, size)
     inputs = {r: {m: x.to(device) for m, x in d.items()} for r, d in batch["inputs"].items()}
     present = {r: {m: x.to(device) for m, x in d.items()} for r, d in batch["present"].items()}
     out = {}
-    with torch.inference_mode():
+    with torch.inference_mode(), precision.autocast(torch.device(device), dtype):
         for nm in models:
             logits = nm.model(inputs, present)
             out[nm.name] = logits.argmax(dim=1)[0].to("cpu", torch.uint8).numpy()
@@ -154,7 +157,7 @@ def strip_tiles(frame: Frame, lut: np.ndarray, preds: dict, errors: dict, mious:
 
 
 def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | None = None, every: int = 1,
-           max_frames: int | None = None, models: Sequence[NamedModel] = (), device="cpu",
+           max_frames: int | None = None, models: Sequence[NamedModel] = (), device="cpu", dtype=None,
            strips_dir: str | Path | None = None, point_stride: int | None = None,
            progress: Callable[[int], None] | None = None, skips=None) -> StreamStats:
     """Log ``sequences`` of ``reader`` into ``rec``; with ``models``, their predictions too
@@ -199,7 +202,7 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
         last = offset + frame.time - seq_start
 
         ego = frame.agents.get(EGO)
-        preds = predict(models, frame, size, device) if models and ego is not None and ego.rgb is not None else {}
+        preds = predict(models, frame, size, device, dtype) if models and ego is not None and ego.rgb is not None else {}
         t2 = time.perf_counter()
         stats.forward_s += t2 - t1
 
