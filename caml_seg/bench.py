@@ -13,17 +13,28 @@ models are built as ``--preset paper`` builds them (the stride-32 ``fcn32s`` hea
 - ``train_frames_per_s``: optimisation steps of the deployed stage (with the teacher's forward
   pass for distillation, as in training) on tensors already in memory.
 - ``gflops_frame``: forward FLOPs for one frame, counted by ``torch.utils.flop_counter``.
+
+The main rows compute in the precision training uses by default (``amp``: bf16 autocast on a CPU
+with AVX-512 BF16/AMX or a GPU with bf16; :mod:`caml_seg.precision`). ``compare_precision`` adds
+rows per variant and input size with the training throughput and the evaluation latency in fp32
+and under autocast, measured alternately in the same run. ``train_end_to_end`` times whole
+``caml-seg train`` runs with ``amp=true`` against ``amp=false`` on the same data and seed.
 """
 
 from __future__ import annotations
 
+import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 
 import torch
 
+from caml_seg import precision
 from caml_seg.comm import encode_feature_map
 from caml_seg.losses import cross_entropy, kd_loss
 from caml_seg.models import VARIANTS, build_model, count_params
@@ -102,26 +113,38 @@ def forward_flops(model, inputs, present) -> int:
     return int(counter.get_total_flops())
 
 
+def _channels_last(tree, on: bool):
+    if not on:
+        return tree
+    return {r: {m: x.contiguous(memory_format=torch.channels_last) for m, x in d.items()} for r, d in tree.items()}
+
+
 def train_throughput(variant: str, size: int, batch: int, steps: int, device: torch.device,
-                     generator: torch.Generator) -> float:
-    """Frames/s of the deployed stage's optimisation step (distillation included where it applies)."""
-    student = build_model(variant, "student", BENCH_CLASSES).to(device).train()
+                     generator: torch.Generator, dtype=None) -> float:
+    """Frames/s of the deployed stage's optimisation step (distillation included where it applies),
+    computed as ``caml-seg train`` computes it in ``dtype`` (None: fp32): autocast forward passes,
+    fp32 losses, channels_last where :func:`caml_seg.precision.use_channels_last` says so."""
+    cl = precision.use_channels_last(device, True, dtype)
+    fmt = torch.channels_last if cl else torch.contiguous_format
+    student = build_model(variant, "student", BENCH_CLASSES).to(device, memory_format=fmt).train()
     teacher = None
     if VARIANTS[variant]["teacher"] is not None:
-        teacher = build_model(variant, "teacher", BENCH_CLASSES).to(device).eval()
+        teacher = build_model(variant, "teacher", BENCH_CLASSES).to(device, memory_format=fmt).eval()
     model_for_inputs = teacher or student
     inputs, present, label = make_batch(model_for_inputs, batch, size, device, generator)
+    inputs = _channels_last(inputs, cl)
     opt = torch.optim.Adam(student.parameters(), lr=1e-3)
-    use_amp = device.type == "cuda"
 
     def step():
-        with torch.autocast(device.type, enabled=use_amp):
+        with precision.autocast(device, dtype):
+            logits = student(inputs, present)
             if teacher is not None:
                 with torch.no_grad():
                     t_logits = teacher(inputs, present)
-                loss = kd_loss(student(inputs, present), t_logits, label)
-            else:
-                loss = cross_entropy(student(inputs, present), label)
+        if teacher is not None:
+            loss = kd_loss(logits.float(), t_logits.float(), label)
+        else:
+            loss = cross_entropy(logits.float(), label)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -130,8 +153,78 @@ def train_throughput(variant: str, size: int, batch: int, steps: int, device: to
     return batch / (ms / 1000.0)
 
 
+def eval_latency_ms(variant: str, size: int, batch: int, repeats: int, device: torch.device,
+                    generator: torch.Generator, dtype=None) -> float:
+    """Median ms of the deployed student's forward pass on ``batch`` frames in ``dtype``."""
+    cl = precision.use_channels_last(device, True, dtype)
+    model = build_model(variant, "student", BENCH_CLASSES).to(device).eval()
+    if cl:
+        model = model.to(memory_format=torch.channels_last)
+    inputs, present, _ = make_batch(model, batch, size, device, generator)
+    inputs = _channels_last(inputs, cl)
+    with torch.inference_mode(), precision.autocast(device, dtype):
+        return median_ms(lambda: model(inputs, present), device, repeats, warmup=2)
+
+
+def compare_precision(variants: Sequence[str], sizes: Sequence[int], device: torch.device, train_batch: int,
+                      train_steps: int, repeats: int, progress: Callable[[str], None] | None = None) -> list[dict]:
+    """Per variant and size: training frames/s and evaluation latency (1 frame) in fp32 and in the
+    autocast dtype, each pair measured back to back so that the machine's load hits both alike."""
+    dtype = precision.autocast_dtype(device, True)
+    rows = []
+    for size in sizes:
+        for v in variants:
+            if progress:
+                progress(f"{v} at {size}², fp32 vs {precision.describe(dtype)}")
+            g = torch.Generator().manual_seed(0)
+            tp = {p: train_throughput(v, size, train_batch, train_steps, device, g, d)
+                  for p, d in (("fp32", None), ("amp", dtype))}
+            lat = {p: eval_latency_ms(v, size, 1, repeats, device, g, d) for p, d in (("fp32", None), ("amp", dtype))}
+            rows.append({"variant": v, "size": size, "amp_dtype": precision.describe(dtype), "train_batch": train_batch,
+                         "train_frames_per_s_fp32": tp["fp32"], "train_frames_per_s_amp": tp["amp"],
+                         "train_speedup": tp["amp"] / tp["fp32"],
+                         "eval_ms_frame_fp32": lat["fp32"], "eval_ms_frame_amp": lat["amp"],
+                         "eval_speedup": lat["fp32"] / lat["amp"]})
+    return rows
+
+
+def precision_table(rows: list[dict]) -> str:
+    dt = rows[0]["amp_dtype"] if rows else "amp"
+    lines = [f"| variant | input | train frames/s fp32 | train frames/s {dt} | × | eval ms/frame fp32 "
+             f"| eval ms/frame {dt} | × |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['variant']} | {r['size']}² | {r['train_frames_per_s_fp32']:.1f} "
+                     f"| {r['train_frames_per_s_amp']:.1f} | **{r['train_speedup']:.2f}** "
+                     f"| {r['eval_ms_frame_fp32']:.1f} | {r['eval_ms_frame_amp']:.1f} | {r['eval_speedup']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def train_end_to_end(variant: str, size: int, data: str | None, overrides: Sequence[str] = (),
+                     rounds: int = 1, progress: Callable[[str], None] | None = None) -> dict:
+    """Wall time of whole ``caml-seg train`` runs (fresh processes: start-up, data cache, both
+    stages, checkpoints and the final evaluation) with ``amp=false`` and ``amp=true``, alternated
+    ``rounds`` times on the same data, seed and settings; the speed-up is fp32 time / amp time."""
+    times: dict[str, list[float]] = {"false": [], "true": []}
+    base = [sys.executable, "-m", "caml_seg", "train", "--variant", variant, *(["--data", str(data)] if data else [])]
+    with tempfile.TemporaryDirectory(prefix="caml-bench-") as tmp:
+        for r in range(rounds):
+            for amp in ("false", "true"):
+                if progress:
+                    progress(f"caml-seg train --variant {variant} size={size} amp={amp} (round {r + 1}/{rounds})")
+                out = os.path.join(tmp, f"{amp}-{r}")
+                t0 = time.perf_counter()
+                proc = subprocess.run([*base, "--out", out, f"size={size}", "progress=false", *overrides, f"amp={amp}"],
+                                      capture_output=True, text=True)
+                times[amp].append(time.perf_counter() - t0)
+                if proc.returncode != 0:
+                    raise RuntimeError(f"caml-seg train amp={amp} failed:\n{proc.stderr[-2000:]}")
+    fp32, amp = statistics.median(times["false"]), statistics.median(times["true"])
+    return {"variant": variant, "size": size, "overrides": list(overrides), "rounds": rounds,
+            "seconds_fp32": times["false"], "seconds_amp": times["true"], "speedup": fp32 / amp}
+
+
 def bench_variant(variant: str, size: int, device: torch.device, repeats: int, train_batch: int,
-                  train_steps: int, seed: int = 0) -> dict:
+                  train_steps: int, seed: int = 0, dtype=None) -> dict:
     g = torch.Generator().manual_seed(seed)
     model = build_model(variant, "student", BENCH_CLASSES).to(device).eval()
     teacher_params = None
@@ -139,53 +232,69 @@ def bench_variant(variant: str, size: int, device: torch.device, repeats: int, t
         teacher_params = count_params(build_model(variant, "teacher", BENCH_CLASSES))
     one = make_batch(model, 1, size, device, g)
     many = make_batch(model, 32, size, device, g)
+    flops = forward_flops(model, one[0], one[1])
+    cl = precision.use_channels_last(device, True, dtype)
+    if cl:
+        model = model.to(memory_format=torch.channels_last)
+        one = (_channels_last(one[0], True), *one[1:])
+        many = (_channels_last(many[0], True), *many[1:])
     drone_ms, package, package16 = 0.0, 0, 0
     with torch.inference_mode():
-        lat1 = median_ms(lambda: model(one[0], one[1]), device, repeats, warmup=2)
-        lat32 = median_ms(lambda: model(many[0], many[1]), device, max(2, repeats // 3))
+        with precision.autocast(device, dtype):
+            lat1 = median_ms(lambda: model(one[0], one[1]), device, repeats, warmup=2)
+            lat32 = median_ms(lambda: model(many[0], many[1]), device, max(2, repeats // 3))
+            if "aerial" in one[0]:
+                drone_ms = drone_share_ms(model, model.encoders["aerial_rgb"], one, device, repeats)
         if "aerial" in one[0]:
-            enc = model.encoders["aerial_rgb"]
-            drone_ms = drone_share_ms(model, enc, one, device, repeats)
-            fmap = enc(one[0]["aerial"]["rgb"])["c5"][0]
+            fmap = model.encoders["aerial_rgb"](one[0]["aerial"]["rgb"])["c5"][0]
             package = len(encode_feature_map(fmap, "float32"))
             package16 = len(encode_feature_map(fmap, "float16"))
     return {
         "variant": variant,
         "params": count_params(model),
         "teacher_params": teacher_params,
-        "gflops_frame": forward_flops(model, one[0], one[1]) / 1e9,
+        "gflops_frame": flops / 1e9,
         "latency_ms_frame": lat1,
         "latency_ms_batch32": lat32,
         "ego_ms_frame": max(lat1 - drone_ms, 0.0),
         "drone_ms_frame": drone_ms,
         "package_bytes": package,
         "package_bytes_fp16": package16,
-        "train_frames_per_s": train_throughput(variant, size, train_batch, train_steps, device, g),
+        "train_frames_per_s": train_throughput(variant, size, train_batch, train_steps, device, g, dtype),
         "train_batch": train_batch,
     }
 
 
 def run_bench(variants: Sequence[str] = tuple(VARIANTS), size: int = 224, device: str = "auto",
               repeats: int = 9, train_batch: int | None = None, train_steps: int = 3,
-              progress: Callable[[str], None] | None = None) -> dict:
+              progress: Callable[[str], None] | None = None, amp: bool = True,
+              compare_sizes: Sequence[int] = ()) -> dict:
+    """The main rows at ``size`` in the precision ``amp`` gives; with ``compare_sizes``, also
+    :func:`compare_precision`'s rows at those sizes."""
     from caml_seg.train import select_device
 
     dev = select_device(device)
     if dev.type == "cuda":
         torch.backends.cudnn.benchmark = True
+    dtype = precision.autocast_dtype(dev, amp)
     batch = train_batch or (32 if dev.type == "cuda" else 8)
     rows = []
     for v in variants:
         if progress:
             progress(v)
-        rows.append(bench_variant(v, size, dev, repeats, batch, train_steps))
-    return {"device": device_name(dev), "size": [size, size], "torch": torch.__version__, "rows": rows}
+        rows.append(bench_variant(v, size, dev, repeats, batch, train_steps, dtype=dtype))
+    out = {"device": device_name(dev), "size": [size, size], "torch": torch.__version__,
+           "precision": precision.describe(dtype), "rows": rows}
+    if compare_sizes:
+        out["precision_rows"] = compare_precision(variants, compare_sizes, dev, batch, train_steps, repeats, progress)
+    return out
 
 
 def markdown_table(result: dict) -> str:
     fcn = next((r for r in result["rows"] if r["variant"] == "fcn"), None)
     lines = [
-        f"Device: {result['device']} · input {result['size'][0]}×{result['size'][1]} · torch {result['torch']}",
+        f"Device: {result['device']} · input {result['size'][0]}×{result['size'][1]} · torch {result['torch']} "
+        f"· {result.get('precision', 'fp32')}",
         "",
         "| variant | student params | teacher params | GFLOPs/frame | latency/frame (ms) | × FCN | latency/batch 32 (ms) "
         "| ego ms/frame | drone ms/frame | package fp32 (KB) | package fp16 (KB) | train frames/s (batch) |",
@@ -200,4 +309,9 @@ def markdown_table(result: dict) -> str:
             f"| {r['package_bytes'] / 1000:.1f} | {r['package_bytes_fp16'] / 1000:.1f} "
             f"| {r['train_frames_per_s']:.1f} ({r['train_batch']}) |"
         )
-    return "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n"
+    if result.get("precision_rows"):
+        text += ("\nfp32 against mixed precision, each pair measured back to back (training: the deployed "
+                 f"stage's step, batch {result['precision_rows'][0]['train_batch']}; evaluation: one frame):\n\n"
+                 + precision_table(result["precision_rows"]))
+    return text

@@ -27,6 +27,18 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (cuda when available; default)")
     p.add_argument("--repeats", type=int, default=9, help="timed repetitions per latency figure (median)")
     p.add_argument("--train-batch", type=int, help="batch for the throughput figure (default: 8 on CPU, 32 on CUDA)")
+    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True,
+                   help="the main table in the precision training uses by default: bf16 autocast where the "
+                        "CPU or GPU has it (default); --no-amp: fp32")
+    p.add_argument("--compare-precision", metavar="S[,S]", nargs="?", const="96,224",
+                   help="also measure training frames/s and evaluation latency in fp32 against mixed precision "
+                        "at these input sizes, back to back (default when given without sizes: 96,224)")
+    p.add_argument("--train-run", metavar="VARIANT",
+                   help="instead of the table: time whole `caml-seg train --variant VARIANT` runs with amp=false "
+                        "and amp=true on the same data and settings (at --size; --data, --rounds, key=value)")
+    p.add_argument("--data", metavar="DIR", help="with --train-run: the dataset (default: the embedded default one)")
+    p.add_argument("--rounds", type=int, default=1, help="with --train-run: alternate fp32/amp runs this many times")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="with --train-run: training config overrides")
     return p
 
 
@@ -46,9 +58,22 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--size must be at least 32 and --repeats at least 1")
     if args.device not in ("auto", "cpu") and not args.device.startswith("cuda"):
         raise UsageError(f"--device must be cpu, cuda or auto, got {args.device!r}")
+
+    def say(what):
+        print(f"benchmarking {what} ...", file=sys.stderr, flush=True)
+
+    if args.train_run:
+        return _train_run(args, say)
+    if args.overrides:
+        raise UsageError(f"key=value overrides ({' '.join(args.overrides)}) go with --train-run only")
+    try:
+        sizes = [int(x) for x in args.compare_precision.split(",") if x.strip()] if args.compare_precision else []
+    except ValueError:
+        raise UsageError(f"--compare-precision takes sizes like 96,224, got {args.compare_precision!r}") from None
+    if any(x < 32 for x in sizes):
+        raise UsageError(f"--compare-precision sizes must be at least 32, got {args.compare_precision}")
     result = run_bench(variants, size=args.size, device=args.device, repeats=args.repeats,
-                       train_batch=args.train_batch,
-                       progress=lambda v: print(f"benchmarking {v} ...", file=sys.stderr, flush=True))
+                       train_batch=args.train_batch, progress=say, amp=args.amp, compare_sizes=sizes)
     table = markdown_table(result)
     print(table)
     from caml_seg.data.format import write_bytes_atomic
@@ -59,4 +84,29 @@ def run(args: argparse.Namespace) -> int:
         cmd = "caml-seg bench " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["bench"] else "caml-seg bench"
         text = f"# Benchmarks\n\nCommand: `{cmd}`\n\n{table}"
         write_bytes_atomic(Path(args.markdown), text.encode())
+    return 0
+
+
+def _train_run(args, say) -> int:
+    import json
+
+    from caml_seg.bench import train_end_to_end
+    from caml_seg.data.format import write_bytes_atomic
+    from caml_seg.errors import UsageError
+    from caml_seg.models import VARIANTS
+
+    if args.train_run not in VARIANTS:
+        raise UsageError(f"--train-run: unknown variant {args.train_run!r}; known: {', '.join(VARIANTS)}")
+    if args.rounds < 1:
+        raise UsageError(f"--rounds must be at least 1, got {args.rounds}")
+    bad = [o for o in args.overrides if "=" not in o or o.split("=", 1)[0] in ("amp", "out", "variant", "size")]
+    if bad:
+        raise UsageError(f"--train-run overrides must be key=value and not amp/out/variant/size: {' '.join(bad)}")
+    r = train_end_to_end(args.train_run, args.size, args.data, args.overrides, args.rounds, progress=say)
+    line = (f"caml-seg train --variant {r['variant']} size={r['size']} {' '.join(r['overrides'])}: "
+            f"amp=false {' / '.join(f'{t:.1f}' for t in r['seconds_fp32'])} s, "
+            f"amp=true {' / '.join(f'{t:.1f}' for t in r['seconds_amp'])} s: **{r['speedup']:.2f}×** end to end")
+    print(line)
+    if args.json:
+        write_bytes_atomic(Path(args.json), (json.dumps(r, indent=1) + "\n").encode())
     return 0
