@@ -371,10 +371,7 @@ def _calls_by_function(tree):
 
 
 #: pickle that reads no file, and why: (file, function)
-ALLOWED_PICKLE = {
-    ("caml_seg/coped/importer.py", "result"): "results of the importer's own forked workers, over a pipe (IPC, "
-                                              "as multiprocessing does it); never a file",
-}
+ALLOWED_PICKLE: dict[tuple[str, str], str] = {}
 
 
 def test_no_unsafe_deserialisation_anywhere():

@@ -299,11 +299,11 @@ def test_worker_processes_write_what_the_main_process_writes(imported, tmp_path)
         assert (out / rel).read_bytes() == (inline / rel).read_bytes(), rel
 
 
-def test_frames_larger_than_a_slot_go_through_the_pipe(imported, tmp_path, monkeypatch):
-    from caml_seg.coped import importer
+def test_one_frame_per_task_writes_the_same(imported, tmp_path, monkeypatch):
+    from caml_seg.coped import frames
 
     out, _, root = imported
-    monkeypatch.setattr(importer, "SLOT_BYTES", 64)  # every frame is larger than that
+    monkeypatch.setattr(frames, "CHUNK", 1)  # the fixture's 6 frames went as tasks of 4 and 2
     big = tmp_path / "big"
     assert run_import(root / "bags", big, "--labels", str(root / "labels"), "--aerial-to-ground", "1,2,3,0,0,0,1",
                       "--workers", "2") == 0
@@ -480,16 +480,3 @@ def test_bad_labels(good_bags, tmp_path, capsys):
     (labels / "000000.png").unlink()
     cv2.imwrite(str(labels / "frame_a.png"), np.zeros((H, W), np.uint8))
     _fails(capsys, [*base, "--labels", str(labels), "--out", str(tmp_path / "o3")], "frame_a.png")
-
-
-def test_odometry_parser_matches_rosbags():
-    from caml_seg.coped.images import CorruptImage
-    from caml_seg.coped.importer import deserialize, parse_odometry
-
-    raw = TS.serialize_ros1(odom(at(1.25), (1.5, -2.25, 0.125), 0.7, frame="wanda/odom"), "nav_msgs/msg/Odometry")
-    msg = deserialize(raw, "nav_msgs/msg/Odometry")
-    p, o = msg.pose.pose.position, msg.pose.pose.orientation
-    assert parse_odometry(raw) == (at(1.25), "wanda/odom", "base_link", (p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
-    for cut in (3, 20, len(raw) - 1):  # too short for the message: unreadable, as rosbags finds it
-        with pytest.raises(CorruptImage):
-            parse_odometry(raw[:cut])

@@ -19,7 +19,7 @@ from caml_seg.cli import main
 from caml_seg.coped import export_bags
 from caml_seg.coped.calibration import d435_default, load_intrinsics
 from caml_seg.coped.geometry import interpolate_poses, parse_transform, rot_to_quat, slerp
-from caml_seg.coped.images import PNG_ENCODERS, CorruptImage, depth_png, encode_rgb_png, png_info
+from caml_seg.coped.images import CorruptImage, depth_png, png_info
 from caml_seg.data import DatasetReader, DatasetWriter
 from caml_seg.data.check import check_dataset
 from caml_seg.errors import DataError, UsageError
@@ -265,15 +265,6 @@ def test_png_structure_checks():
     eight = cv2.imencode(".png", np.zeros((2, 2), np.uint8))[1].tobytes()
     with pytest.raises(CorruptImage, match="8-bit"):
         depth_png("png", eight)
-
-
-@pytest.mark.parametrize("encoder", PNG_ENCODERS)
-def test_png_encoders_are_lossless(encoder):
-    rng = np.random.default_rng(1)
-    rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-    png = encode_rgb_png(rgb, encoder)
-    back = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    np.testing.assert_array_equal(back, rgb)
 
 
 def test_generate_coped_bag_then_import(tmp_path):

@@ -54,9 +54,6 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument("--name", help="dataset name in dataset.json (default: the --out folder's name)")
     p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), metavar="N",
                    help="worker processes that decode, check and write the images (0 = all in the main process)")
-    p.add_argument("--png-encoder", choices=["fpng", "cv2"], default=None,
-                   help="RGB PNG writer: fpng (fast, files ~20%% larger; needs the fpng package) or cv2 (libpng "
-                        "level 1); default: fpng when installed")
     p.add_argument("--json", metavar="FILE", help="also write the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bars or summary")
     return p
@@ -64,7 +61,6 @@ def register(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from caml_seg.coped.geometry import DEFAULT_T_BODY_CAM, parse_transform
-    from caml_seg.coped.images import PNG_ENCODERS
     from caml_seg.coped.importer import ImportOptions, format_summary, import_coped, summary_dict
 
     opts = ImportOptions(
@@ -84,7 +80,6 @@ def run(args: argparse.Namespace) -> int:
         topics={k: getattr(args, f"topic_{k}") for k in TOPIC_OPTIONS if getattr(args, f"topic_{k}")},
         name=args.name,
         workers=args.workers,
-        png_encoder=args.png_encoder or PNG_ENCODERS[0],
         progress=not args.quiet,
     )
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))

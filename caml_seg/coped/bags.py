@@ -11,13 +11,37 @@ from __future__ import annotations
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
+from functools import lru_cache
 from pathlib import Path
 
+from caml_seg.coped.images import CorruptImage
 from caml_seg.errors import DataError
 
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 ODOMETRY = "nav_msgs/msg/Odometry"
+
+
+@lru_cache(maxsize=1)
+def typestore():
+    """rosbags' ROS1 Noetic message types (CoPeD was recorded on Noetic)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS1_NOETIC)
+
+
+def deserialize(raw: bytes | memoryview, msgtype: str):
+    """A ROS1 message, by rosbags' ``deserialize_ros1``; CorruptImage when the bytes do not parse as
+    ``msgtype``. Byte arrays (``uint8[] data``) come back as NumPy views of ``raw``, not copies."""
+    try:
+        return typestore().deserialize_ros1(raw, msgtype)
+    except Exception as exc:  # rosbags raises assorted errors (SerdeError, struct, index) on bad bytes
+        raise CorruptImage(f"message does not deserialize as {msgtype} ({type(exc).__name__})") from None
+
+
+def stamp_ns(msg) -> int:
+    """``header.stamp`` of a deserialized message in nanoseconds."""
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
 @dataclass(frozen=True)

@@ -28,9 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from caml_seg.coped.bags import CAMERA_INFO, COMPRESSED_IMAGE, ODOMETRY, Topics
+from caml_seg.coped.bags import CAMERA_INFO, COMPRESSED_IMAGE, ODOMETRY, Topics, typestore
 from caml_seg.coped.images import COLOR_FORMAT, DEPTH_FORMAT, compressed_depth_payload
-from caml_seg.coped.importer import typestore
 
 W, H = 640, 480
 POOL = 24
@@ -195,7 +194,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gb", type=float, default=1.0, help="total size of the bag pair (default: 1.0)")
     p.add_argument("--dir", default="/tmp/coped-bench", help="work folder (bags, dataset)")
     p.add_argument("--workers", type=int, default=None, help="import-coped --workers (default: its own)")
-    p.add_argument("--png-encoder", choices=["fpng", "cv2"], help="import-coped --png-encoder")
     p.add_argument("--reuse", action="store_true", help="reuse bags already in --dir")
     p.add_argument("--json", help="write the figures here as JSON")
     args = p.parse_args(argv)
@@ -218,8 +216,6 @@ def main(argv: list[str] | None = None) -> int:
            "--aerial", "race1", "--out", str(out), "--json", str(summary)]
     if args.workers is not None:
         cmd += ["--workers", str(args.workers)]
-    if args.png_encoder:
-        cmd += ["--png-encoder", args.png_encoder]
     t1 = time.perf_counter()
     child = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     sampler = TreeMemory(child.pid)
@@ -258,7 +254,6 @@ def main(argv: list[str] | None = None) -> int:
         "worker_seconds": {k: round(v, 2) for k, v in s["timings"].items()},
         "dataset_bytes": out_bytes,
         "cpus": os.cpu_count(),
-        "png_encoder": args.png_encoder or _encoder(),
     }
     print(stdout, end="")
     print(json.dumps(figures, indent=1))
@@ -267,12 +262,6 @@ def main(argv: list[str] | None = None) -> int:
 
         write_json_atomic(Path(args.json), figures)
     return 0
-
-
-def _encoder() -> str:
-    from caml_seg.coped.images import PNG_ENCODERS
-
-    return PNG_ENCODERS[0]
 
 
 if __name__ == "__main__":

@@ -23,17 +23,15 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from caml_seg.coped.bags import CAMERA_INFO, COMPRESSED_IMAGE, ODOMETRY, Topics
+from caml_seg.coped.bags import CAMERA_INFO, COMPRESSED_IMAGE, ODOMETRY, Topics, typestore
 from caml_seg.coped.geometry import DEFAULT_T_BODY_CAM, invert, rot_to_quat
 from caml_seg.coped.images import COLOR_FORMAT, DEPTH_FORMAT, compressed_depth_payload, encode_jpeg
-from caml_seg.coped.importer import typestore
-from caml_seg.data.format import DatasetReader, read_png, write_bytes_atomic
+from caml_seg.data.format import AtomicPath, DatasetReader, read_png, write_bytes_atomic
 from caml_seg.errors import DataError
 
 
@@ -54,8 +52,8 @@ class _Bag:
         from rosbags.rosbag1 import Writer
 
         self.path = path
-        self.tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        path.parent.mkdir(parents=True, exist_ok=True)
+        self.atomic = AtomicPath(path)
+        self.tmp = Path(self.atomic.tmp)
         self.tmp.unlink(missing_ok=True)
         self.writer = Writer(self.tmp)
         self.writer.open()
@@ -70,12 +68,12 @@ class _Bag:
 
     def close(self) -> Path:
         self.writer.close()
-        os.replace(self.tmp, self.path)
+        self.atomic.commit()
         return self.path
 
     def abort(self) -> None:
         self.writer.abort()
-        self.tmp.unlink(missing_ok=True)
+        self.atomic.discard()
 
 
 def _header(stamp_ns: int, frame_id: str, seq: int):

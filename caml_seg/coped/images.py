@@ -19,7 +19,7 @@ import zlib
 import cv2
 import numpy as np
 
-from caml_seg.data.format import depth_to_mm
+from caml_seg.data.format import depth_to_mm, encode_png
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SOI = b"\xff\xd8"
@@ -31,9 +31,6 @@ INV_DEPTH = 0
 #: what the exporter (and ROS1 compressed_image_transport for an rgb8 camera) puts in ``format``.
 COLOR_FORMAT = "rgb8; jpeg compressed bgr8"
 DEPTH_FORMAT = "16UC1; compressedDepth"
-
-#: PNG encoders, fastest first (fpng is a dependency of caml-seg; cv2 is kept for comparison).
-PNG_ENCODERS = ("fpng", "cv2")
 
 
 class CorruptImage(Exception):
@@ -70,22 +67,6 @@ def decode_color(data: bytes | memoryview | np.ndarray) -> np.ndarray:
     if img is None:
         raise CorruptImage("image data does not decode")
     return img if _IMREAD_RGB is not None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def encode_rgb_png(rgb: np.ndarray, encoder: str = PNG_ENCODERS[0]) -> bytes:
-    """PNG bytes of an RGB uint8 image by ``encoder``: 'fpng' (what every caml-seg writer uses,
-    :func:`caml_seg.data.format.encode_png`), or 'cv2' (libpng, the format's settings). Both decode
-    to the same pixels."""
-    from caml_seg.data.format import PNG_PARAMS, encode_png
-
-    if encoder == "fpng":
-        return encode_png(rgb)
-    if encoder != "cv2":
-        raise ValueError(f"unknown PNG encoder {encoder!r}; available: {list(PNG_ENCODERS)}")
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR), PNG_PARAMS)
-    if not ok:
-        raise ValueError("PNG encoding failed")
-    return buf.tobytes()
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
@@ -161,10 +142,7 @@ def _inverse_depth_to_mm(png: bytes | memoryview, quant_a: float, quant_b: float
     with np.errstate(divide="ignore", invalid="ignore"):
         depth[valid] = quant_a / (inv[valid].astype(np.float64) - quant_b)
     mm = depth_to_mm(depth)
-    ok, out = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise CorruptImage("could not re-encode converted depth")
-    return out.tobytes(), mm.shape[1], mm.shape[0]
+    return encode_png(mm), mm.shape[1], mm.shape[0]
 
 
 def compressed_depth_payload(png_mm: bytes) -> bytes:

@@ -55,6 +55,7 @@ PNG_PARAMS = [
     cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
     cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
 ]
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: 16-bit millimetres top out at 65.535 m.
 MAX_DEPTH_M = 65.535
 
@@ -110,7 +111,7 @@ def decode_png(data: bytes, path: str | Path = "<bytes>") -> np.ndarray:
 def _png_is_complete(data: bytes) -> bool:
     # libpng happily returns a partially decoded image for some truncations; the IEND chunk
     # at the very end is the format's own completeness marker.
-    return data[:8] == b"\x89PNG\r\n\x1a\n" and data[-12:-8] == b"\x00\x00\x00\x00" and data[-8:-4] == b"IEND"
+    return data[:8] == PNG_SIGNATURE and data[-12:-8] == b"\x00\x00\x00\x00" and data[-8:-4] == b"IEND"
 
 
 def read_png(path: str | Path, kind: str | None = None) -> np.ndarray:
@@ -137,17 +138,44 @@ def check_image(arr: np.ndarray, kind: str, path: str | Path) -> None:
         raise DataError(path, f"{kind} image has dtype {arr.dtype}, expected {np.dtype(dtype).name}")
 
 
-def write_bytes_atomic(path: str | Path, data: bytes, make_parent: bool = True) -> None:
-    """Write ``data`` to ``path`` via a temporary sibling ``.NAME.tmpPID`` and a rename.
+class AtomicPath:
+    """A temporary sibling ``.NAME.tmpPID`` of ``path`` to write to, moved over ``path`` by
+    :meth:`commit` (or on leaving a ``with`` block normally) and removed by :meth:`discard` (or when
+    the block raises). The one place that renames files into place: every output of caml-seg goes
+    through it, so a reader never sees a half-written file, and a rerun's DatasetWriter removes the
+    leftovers of a killed one (``.*.tmp*``). ``make_parent=False`` skips creating the folder."""
+
+    def __init__(self, path: str | Path, make_parent: bool = True):
+        self.path = os.fspath(path)
+        folder, name = os.path.split(self.path)
+        if make_parent and folder:
+            os.makedirs(folder, exist_ok=True)
+        self.tmp = os.path.join(folder, f".{name}.tmp{os.getpid()}")
+
+    def commit(self) -> None:
+        os.replace(self.tmp, self.path)
+
+    def discard(self) -> None:
+        try:
+            os.unlink(self.tmp)
+        except FileNotFoundError:
+            pass
+
+    def __enter__(self) -> str:
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.discard()
+
+
+def write_bytes_atomic(path: str | Path, data: bytes | memoryview, make_parent: bool = True) -> None:
+    """Write ``data`` to ``path`` through :class:`AtomicPath`.
     ``make_parent=False`` skips creating the folder (a caller writing many files into one)."""
-    path = os.fspath(path)
-    folder, name = os.path.split(path)
-    if make_parent and folder:
-        os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
+    with AtomicPath(path, make_parent) as tmp, open(tmp, "wb") as f:
         f.write(data)
-    os.replace(tmp, path)
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
@@ -344,6 +372,38 @@ def image_path(root: Path, sequence: str, agent: str, kind: str, file: str, clea
 # --------------------------------------------------------------------------- writer
 
 
+class ImageFiles:
+    """Writes the image files of a dataset, each through :func:`write_bytes_atomic`, its folder made
+    once: a frame writes up to eight files, and pathlib and mkdir calls per file had cost as much as a
+    PNG encode (``sim_worlds.benchmark --breakdown``). :class:`DatasetWriter` writes its images with
+    one; a process that only writes images (the CoPeD importer's workers, which write a frame's
+    images before the main process appends its line with ``write_frame``) uses its own."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self._folders: dict[tuple, str] = {}
+
+    def write_png(self, sequence: str, agent: str, kind: str, file: str, png: bytes | memoryview,
+                  clean: bool = False) -> None:
+        """``png`` (encoded PNG bytes, written as they are) as the ``kind`` image ``file`` of ``agent``."""
+        if bytes(png[:8]) != PNG_SIGNATURE:
+            raise ValueError(f"{sequence}/{agent}/{kind}/{file}: data to write is not a PNG")
+        key = (sequence, agent, kind, clean)
+        folder = self._folders.get(key)
+        if folder is None:
+            path = image_path(self.root, sequence, agent, kind, "x", clean).parent
+            path.mkdir(parents=True, exist_ok=True)
+            folder = self._folders[key] = str(path)
+        write_bytes_atomic(f"{folder}/{file}.png", png, make_parent=False)
+
+    def write_image(self, sequence: str, agent: str, kind: str, file: str, image: np.ndarray,
+                    clean: bool = False) -> None:
+        """``image`` (checked against ``kind`` and encoded by :func:`encode_png`) as above."""
+        img = np.asarray(image)
+        check_image(img, kind, f"{sequence}/{agent}/{kind}")
+        self.write_png(sequence, agent, kind, file, encode_png(img), clean)
+
+
 class DatasetWriter:
     """Writes a dataset frame by frame; reopening an existing dataset resumes it.
 
@@ -395,7 +455,7 @@ class DatasetWriter:
             write_json_atomic(path, info)
         self._agents = {a.name for a in self.info.agents}
         self._done: dict[str, set[int]] = {}
-        self._folders: dict[tuple, str] = {}
+        self.images = ImageFiles(self.root)
 
     def _open_sequence(self, sequence: str) -> set[int]:
         if sequence in self._done:
@@ -420,18 +480,6 @@ class DatasetWriter:
         self._done[sequence] = done
         return done
 
-    def _write_image(self, sequence: str, agent: str, kind: str, clean: bool, file: str, data: bytes) -> None:
-        """``write_bytes_atomic`` for one image, its folder made once per writer: a frame writes
-        eight files, and pathlib and mkdir calls per file had cost as much as a PNG encode
-        (``sim_worlds.benchmark --breakdown``)."""
-        key = (sequence, agent, kind, clean)
-        folder = self._folders.get(key)
-        if folder is None:
-            path = image_path(self.root, sequence, agent, kind, "x", clean).parent
-            path.mkdir(parents=True, exist_ok=True)
-            folder = self._folders[key] = str(path)
-        write_bytes_atomic(f"{folder}/{file}.png", data, make_parent=False)
-
     def done_indices(self, sequence: str) -> set[int]:
         """Indices of the frames of ``sequence`` that are complete on disk."""
         return set(self._open_sequence(sequence))
@@ -455,7 +503,7 @@ class DatasetWriter:
                     continue
                 img = np.asarray(entry[key])
                 check_image(img, kind, f"{sequence}/{name}/{key}")
-                self._write_image(sequence, name, kind, clean, file, encode_png(img))
+                self.images.write_png(sequence, name, kind, file, encode_png(img), clean)
             record = {
                 "stamp": float(entry["stamp"]),
                 "file": file,

@@ -8,10 +8,11 @@ square input side it was trained at), ``epoch``, ``val_miou``, ``state_dict`` an
 
 from __future__ import annotations
 
-import os
 import pickle
 import re
 from pathlib import Path
+
+from caml_seg.data.format import AtomicPath
 
 FORMAT = "caml-seg-checkpoint"
 VERSION = 1
@@ -25,9 +26,8 @@ def save_checkpoint(obj: dict, path: str | Path) -> None:
     import torch
 
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save({"format": FORMAT, "version": VERSION, **obj}, tmp)
-    os.replace(tmp, path)
+    with AtomicPath(path, make_parent=False) as tmp:
+        torch.save({"format": FORMAT, "version": VERSION, **obj}, tmp)
 
 
 def read_checkpoint(path: str | Path) -> dict:

@@ -22,6 +22,7 @@ import urllib.parse
 from dataclasses import dataclass
 from pathlib import Path
 
+from caml_seg.data.format import AtomicPath
 from caml_seg.errors import CamlSegError, DataError, UsageError
 
 SPEC_HELP = "save:PATH (an .rrd file), serve (web viewer on --bind, localhost by default) or spawn (native viewer)"
@@ -133,7 +134,8 @@ class Sink:
         self.partial: Path | None = None
         if target.kind == "save":
             # written under a temporary name and renamed on close, so that PATH is always complete
-            self.partial = target.path.with_name(f".{target.path.name}.tmp{os.getpid()}")
+            self.atomic = AtomicPath(target.path)
+            self.partial = Path(self.atomic.tmp)
             rec.save(self.partial, default_blueprint=blueprint)
         elif target.kind == "serve":
             self.server = RerunServer(bind, grpc_port, web_port, memory_limit)
@@ -161,10 +163,10 @@ class Sink:
                 self.server.stop()
         if self.partial is not None:
             if complete:
-                os.replace(self.partial, self.target.path)
+                self.atomic.commit()
                 self.log(f"rerun: wrote {self.target.path}")
             else:
-                self.partial.unlink(missing_ok=True)
+                self.atomic.discard()
 
     def _serve_until_interrupted(self) -> None:
         # SIGTERM (a batch system, `kill`) ends the wait like Ctrl-C, so the server is stopped too

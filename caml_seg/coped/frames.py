@@ -1,0 +1,295 @@
+"""Pass 2 of ``import-coped``: the planned frames' images and ``frames.jsonl`` lines.
+
+The main process streams the bags again and hands each planned frame's raw messages, a few frames per
+task, to a :class:`concurrent.futures.ProcessPoolExecutor`. A worker deserializes them (rosbags),
+decodes and checks the images, and writes them through the dataset format's
+:class:`~caml_seg.data.format.ImageFiles` (atomic writes); the main process takes the results in
+submission order and appends each frame's line through :class:`DatasetWriter`, so a line is only
+ever written after all its images exist, in index order. At most ``2 × workers`` tasks are in
+flight, so memory does not grow with the bags' size.
+
+Processes rather than threads: fpng holds the GIL while it encodes, and so does the per-frame Python.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import signal
+import sys
+import time
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from caml_seg.coped.bags import COMPRESSED_IMAGE, Topics, deserialize, iter_messages
+from caml_seg.coped.images import CorruptImage, decode_color, depth_png
+from caml_seg.coped.plan import FramePlan, SequenceSummary
+from caml_seg.coped.scan import SequenceScan
+from caml_seg.data.format import IGNORE_INDEX, DatasetWriter, ImageFiles, encode_png, image_path, read_png
+from caml_seg.errors import DataError
+
+if TYPE_CHECKING:
+    from caml_seg.coped.importer import ImportOptions, ImportReport
+
+#: frames per task handed to a worker process (fewer round trips; results still come in order).
+CHUNK = 4
+#: medians of indoor/outdoor RealSense depth in millimetres fall well inside this range; outside it the
+#: depth is probably in other units (CoPeD does not document them; mm is the RealSense default).
+PLAUSIBLE_MEDIAN_MM = (150.0, 20_000.0)
+
+
+@dataclass
+class FrameJob:
+    """What a worker needs for one frame: its index (file stem), its label file, the raw messages."""
+
+    index: int
+    label: Path | None
+    colour_raw: bytes
+    depth_raw: bytes
+    aerial_raw: bytes | None
+
+
+@dataclass
+class FrameOutcome:
+    dropped: str | None = None  # "<summary counter>:<why>" when the frame was not written
+    aerial_dropped: str | None = None
+    error: tuple[str, str] | None = None  # a DataError (path, message), re-raised by the main process
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class FrameImages:
+    """Decodes, checks and writes one frame's images; holds only plain, picklable settings, so that
+    each worker process has a copy."""
+
+    def __init__(self, root: Path, seq: str, ground: str, aerial: str, size: tuple[int, int],
+                 aerial_size: tuple[int, int], num_classes: int):
+        self.files = ImageFiles(root)
+        self.seq, self.ground, self.aerial = seq, ground, aerial
+        self.size, self.aerial_size, self.num_classes = tuple(size), tuple(aerial_size), num_classes
+
+    def process(self, job: FrameJob) -> FrameOutcome:
+        try:
+            return self._process(job)
+        except DataError as exc:  # a bad label file: bad input, reported by the main process
+            return FrameOutcome(error=(str(exc.path), exc.message))
+
+    def _process(self, job: FrameJob) -> FrameOutcome:
+        out = FrameOutcome()
+        t0 = time.perf_counter()
+        try:
+            colour = decode_color(deserialize(job.colour_raw, COMPRESSED_IMAGE).data)
+        except CorruptImage as exc:
+            out.dropped = f"corrupt_colour:{exc}"
+            return out
+        try:
+            dmsg = deserialize(job.depth_raw, COMPRESSED_IMAGE)
+            depth, dw, dh = depth_png(dmsg.format, dmsg.data)  # the message's PNG itself, checked
+        except CorruptImage as exc:
+            out.dropped = f"corrupt_depth:{exc}"
+            return out
+        if (colour.shape[1], colour.shape[0]) != self.size or (dw, dh) != self.size:
+            out.dropped = (f"size_mismatch:colour {colour.shape[1]}x{colour.shape[0]}, depth {dw}x{dh}, "
+                           f"camera_info {self.size[0]}x{self.size[1]}")
+            return out
+        aerial = None
+        if job.aerial_raw is not None:
+            try:
+                aerial = decode_color(deserialize(job.aerial_raw, COMPRESSED_IMAGE).data)
+                if (aerial.shape[1], aerial.shape[0]) != self.aerial_size:
+                    raise CorruptImage(f"size {aerial.shape[1]}x{aerial.shape[0]} differs from the sequence's"
+                                       f" {self.aerial_size[0]}x{self.aerial_size[1]}")
+            except CorruptImage as exc:
+                out.aerial_dropped = str(exc)
+                aerial = None
+        label = self._label(job.label) if job.label is not None else None
+        t1 = time.perf_counter()
+        rgb_png = encode_png(colour)
+        aerial_png = encode_png(aerial) if aerial is not None else None
+        t2 = time.perf_counter()
+        file, g = f"{job.index:06d}", self.ground
+        self.files.write_png(self.seq, g, "rgb", file, rgb_png)
+        self.files.write_png(self.seq, g, "depth", file, depth)
+        if label is not None:
+            self.files.write_png(self.seq, g, "label", file, label)
+        if aerial_png is not None:
+            self.files.write_png(self.seq, self.aerial, "rgb", file, aerial_png)
+        t3 = time.perf_counter()
+        out.timings.update(decode=t1 - t0, encode=t2 - t1, write=t3 - t2)
+        return out
+
+    def _label(self, path: Path) -> bytes:
+        img = read_png(path, "label")  # DataError naming the file: bad labels are bad input
+        if (img.shape[1], img.shape[0]) != self.size:
+            raise DataError(path, f"label is {img.shape[1]}x{img.shape[0]}, the ground images {self.size[0]}x{self.size[1]}")
+        bad = np.unique(img[(img >= self.num_classes) & (img != IGNORE_INDEX)])
+        if bad.size:
+            raise DataError(path, f"label ids {bad.tolist()} are outside the class map (0..{self.num_classes - 1}, 255 = ignore)")
+        return path.read_bytes()
+
+
+# --------------------------------------------------------------------------- worker processes
+
+_WORKER: FrameImages | None = None
+
+
+def _init_worker(images: FrameImages) -> None:
+    global _WORKER
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and shuts the pool down
+    _WORKER = images
+
+
+def _process_chunk(jobs: list[FrameJob]) -> list[FrameOutcome]:
+    return [_WORKER.process(job) for job in jobs]
+
+
+class _Inline(Executor):
+    """Runs each task at submit time, in this process (``--workers 0``)."""
+
+    def __init__(self, images: FrameImages):
+        self.images = images
+
+    def submit(self, fn, jobs: list[FrameJob]) -> Future:
+        fut: Future = Future()
+        fut.set_result([self.images.process(job) for job in jobs])
+        return fut
+
+
+def _pool(workers: int, images: FrameImages) -> Executor:
+    if workers <= 0:
+        return _Inline(images)
+    # forked where the OS can (milliseconds, modules already loaded); spawned elsewhere
+    ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else None)
+    return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(images,))
+
+
+# --------------------------------------------------------------------------- main process
+
+
+class _Fetcher:
+    """Pulls the messages a plan needs from a stream, keeping only those (few) still to be used."""
+
+    def __init__(self, stream: Iterator[tuple[str, int, bytes]], needed: set[tuple[str, int]], where: Path):
+        self.stream, self.needed, self.where = stream, needed, where
+        self.buffer: dict[tuple[str, int], bytes] = {}
+
+    def get(self, topic: str, pos: int) -> bytes:
+        key = (topic, pos)
+        while key not in self.buffer:
+            try:
+                t, p, raw = next(self.stream)
+            except StopIteration:
+                raise DataError(self.where, f"message {pos} of {topic} vanished between passes (bags changed?)") from None
+            if (t, p) in self.needed:
+                self.buffer[(t, p)] = raw
+        self.needed.discard(key)
+        return self.buffer.pop(key)
+
+
+def frame_agents(plan: FramePlan, outcome: FrameOutcome, ground: str, aerial: str, K_ground: np.ndarray,
+                 K_aerial: np.ndarray) -> dict:
+    """The ``agents`` of a frame's line (its images are on disk already)."""
+    file = f"{plan.index:06d}"
+    agents = {ground: {"stamp": plan.ground_ns / 1e9, "file": file, "K": K_ground, "T_world_cam": plan.T_ground,
+                       "depth_stamp": plan.depth_ns / 1e9}}
+    if plan.aerial_ns is not None and outcome.aerial_dropped is None:
+        agents[aerial] = {"stamp": plan.aerial_ns / 1e9, "file": file, "K": K_aerial, "T_world_cam": plan.T_aerial}
+    return agents
+
+
+def write_sequence(writer: DatasetWriter, scan: SequenceScan, plans: list[FramePlan], s: SequenceSummary,
+                   intrinsics: dict, num_classes: int, topics: Topics, opts: ImportOptions,
+                   report: ImportReport) -> None:
+    from tqdm import tqdm
+
+    done = writer.done_indices(scan.name)
+    images = FrameImages(writer.root, scan.name, opts.ground, opts.aerial, scan.size, intrinsics["size"], num_classes)
+    K_aerial = np.asarray(intrinsics["K"])
+    g_needed = {(topics.ground_color, p.colour_pos) for p in plans} | {(topics.ground_depth, p.depth_pos) for p in plans}
+    a_needed = {(topics.aerial_color, p.aerial_pos) for p in plans if p.aerial_pos is not None}
+    g = _Fetcher(iter_messages(scan.ground_bags, [topics.ground_color, topics.ground_depth]), g_needed, scan.folder)
+    a = _Fetcher(iter_messages(scan.aerial_bags, [topics.aerial_color]), a_needed, scan.folder)
+    workers = max(0, int(opts.workers)) if any(p.index not in done for p in plans) else 0
+    timings = report.timings
+    t_read = 0.0
+
+    def finish(chunk: list[FramePlan], fut: Future) -> None:
+        for plan, outcome in zip(chunk, fut.result()):
+            if outcome.error:
+                raise DataError(*outcome.error)
+            for k, v in outcome.timings.items():
+                timings[k] = timings.get(k, 0.0) + v
+            if outcome.dropped:
+                kind, why = outcome.dropped.split(":", 1)
+                setattr(s, kind, getattr(s, kind) + 1)
+                if getattr(s, kind) == 1:  # name the first of each kind; the summary counts the rest
+                    tqdm.write(f"{scan.name}: frame {plan.index} skipped: {why}", file=sys.stderr)
+            else:
+                if outcome.aerial_dropped:
+                    s.corrupt_aerial += 1
+                    if s.corrupt_aerial == 1:
+                        tqdm.write(f"{scan.name}: frame {plan.index} kept without {opts.aerial}: {outcome.aerial_dropped}",
+                                   file=sys.stderr)
+                agents = frame_agents(plan, outcome, opts.ground, opts.aerial, scan.K, K_aerial)
+                s.aerial_written += opts.aerial in agents
+                writer.write_frame(scan.name, plan.index, plan.ground_ns / 1e9, agents)
+                s.written += 1
+                if s.depth_median_mm is None:
+                    _check_depth_units(writer, scan.name, opts.ground, plan, s)
+            bar.update(1)
+
+    pool = _pool(workers, images)
+    pending: deque[tuple[list[FramePlan], Future]] = deque()
+    chunk: list[FramePlan] = []
+    jobs: list[FrameJob] = []
+
+    def submit() -> None:
+        pending.append((list(chunk), pool.submit(_process_chunk, list(jobs))))
+        chunk.clear()
+        jobs.clear()
+        while len(pending) > 2 * max(workers, 1):
+            finish(*pending.popleft())
+
+    try:
+        with tqdm(total=len(plans), desc=f"importing {scan.name}", unit="frame", disable=not opts.progress,
+                  file=sys.stderr) as bar:
+            for plan in plans:
+                t0 = time.perf_counter()
+                colour_raw = g.get(topics.ground_color, plan.colour_pos)
+                depth_raw = g.get(topics.ground_depth, plan.depth_pos)
+                aerial_raw = a.get(topics.aerial_color, plan.aerial_pos) if plan.aerial_pos is not None else None
+                t_read += time.perf_counter() - t0
+                if plan.index in done:
+                    s.already_done += 1
+                    s.aerial_written += plan.aerial_pos is not None
+                    bar.update(1)
+                    continue
+                chunk.append(plan)
+                jobs.append(FrameJob(plan.index, plan.label, colour_raw, depth_raw, aerial_raw))
+                if len(jobs) == CHUNK:
+                    submit()
+            if jobs:
+                submit()
+            while pending:
+                finish(*pending.popleft())
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # after an error: drop the tasks not yet started
+        g.stream.close()
+        a.stream.close()
+    timings["read"] = timings.get("read", 0.0) + t_read
+
+
+def _check_depth_units(writer: DatasetWriter, seq: str, ground: str, plan: FramePlan, s: SequenceSummary) -> None:
+    from tqdm import tqdm
+
+    depth = read_png(image_path(writer.root, seq, ground, "depth", f"{plan.index:06d}"), "depth")
+    valid = depth[depth > 0]
+    s.depth_median_mm = float(np.median(valid)) if valid.size else 0.0
+    lo, hi = PLAUSIBLE_MEDIAN_MM
+    if not lo <= s.depth_median_mm <= hi:
+        tqdm.write(f"{seq}: warning: median depth of frame {plan.index} is {s.depth_median_mm:g} (as mm); expected "
+                   f"{lo:g}..{hi:g} mm — is the depth topic in millimetres?", file=sys.stderr)
