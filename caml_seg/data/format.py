@@ -29,7 +29,6 @@ import cv2
 import fpng
 import numpy as np
 
-from caml_seg.data.png import encode_gray_png
 from caml_seg.errors import DataError
 
 FORMAT = "caml-seg-dataset"
@@ -48,9 +47,9 @@ IMAGE_KEYS = {
     "clean_rgb": ("rgb", True),
     "clean_depth": ("depth", True),
 }
-#: libpng settings (zlib level 1 with run-length matching and the "sub" filter) for the CoPeD
-#: importer's optional libpng colour path; depth and labels are written by ``png.encode_gray_png``.
-PNG_PARAMS = [
+#: libpng settings for depth and labels: zlib level 1, run-length matching, the "Sub" filter (the
+#: fastest of libpng's strategies and filters on depth and labels here; docs/simulation.md).
+GRAY_PNG_PARAMS = [
     cv2.IMWRITE_PNG_COMPRESSION, 1,
     cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
     cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
@@ -79,21 +78,21 @@ def mm_to_depth(depth_mm: np.ndarray) -> np.ndarray:
 
 
 def encode_png(image: np.ndarray) -> bytes:
-    """PNG bytes of an RGB uint8 (H, W, 3), or a single-channel uint8/uint16 (H, W) image.
+    """PNG bytes of an RGB uint8 (H, W, 3) image, or a single-channel uint8/uint16 (H, W) one: the
+    format's one encoder for each kind of image (lossless; any PNG reader decodes them).
 
-    RGB goes through fpng (lossless, about 9x faster than libpng at level 1 on a noisy image,
-    files about 14% larger); fpng writes only 8-bit colour, so depth and labels go through
-    :func:`caml_seg.data.png.encode_gray_png` (ISA-L deflate, 3-10x faster than libpng).
+    RGB goes through fpng (about 4x less CPU than libpng at its fastest settings on a 640x480 frame,
+    files ~10 % larger, and 3x the paired frames/s of the CoPeD import; docs/coped.md); fpng writes
+    only 8-bit colour, so depth and labels go through OpenCV's libpng with :data:`GRAY_PNG_PARAMS`.
     """
     img = np.ascontiguousarray(image)
-    if img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8:
+    if img.size and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3:
         return fpng.from_ndarray(img)
-    if img.ndim == 2 and img.dtype in (np.uint8, np.uint16) and img.size:
-        return encode_gray_png(img)
-    ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
-    if not ok:
-        raise ValueError(f"could not encode image of shape {image.shape} and dtype {image.dtype} as PNG")
-    return buf.tobytes()
+    if img.size and img.dtype in (np.uint8, np.uint16) and img.ndim == 2:
+        ok, buf = cv2.imencode(".png", img, GRAY_PNG_PARAMS)
+        if ok:
+            return buf.tobytes()
+    raise ValueError(f"encode_png takes an RGB uint8 (H, W, 3) or a 2-D uint8/uint16 image, not {img.dtype} {img.shape}")
 
 
 def decode_png(data: bytes, path: str | Path = "<bytes>") -> np.ndarray:
