@@ -414,7 +414,7 @@ ALLOWED_WRITES = {
     ("caml_seg/data/format.py", "write_bytes_atomic"): "the atomic writer itself",
     ("caml_seg/data/format.py", "write_frame"): "frames.jsonl is appended last, by design (DESIGN.md §3)",
     ("caml_seg/data/format.py", "_open_sequence"): "cuts a half-written last line of frames.jsonl",
-    ("caml_seg/models/checkpoint.py", "save_checkpoint"): "torch.save to a temporary name, then os.replace",
+    ("caml_seg/models/checkpoint.py", "save_checkpoint"): "torch.save to an AtomicPath's temporary name, renamed on success",
     ("caml_seg/train.py", "_append_jsonl"): "metrics.jsonl is appended line by line",
     ("caml_seg/train.py", "_resume_metrics"): "metrics.jsonl rewritten on resume: a temporary file, then a rename",
     ("caml_seg/train.py", "_write_yaml_atomic"): "a temporary file, then a rename",
