@@ -1,6 +1,7 @@
 """The caml-seg on-disk dataset format (DESIGN.md §3): writer, reader and validation.
 
-Torch-free on purpose: ``sim_worlds`` and the CoPeD importer write through this module.
+Torch-free on purpose: ``sim_worlds`` and the CoPeD importer write through this module. Its PNG
+encoding and atomic writes live in :mod:`caml_seg.data.io` (re-exported here).
 
 Layout::
 
@@ -19,16 +20,29 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
-import fpng
 import numpy as np
 
+# The image files and atomic writes, re-exported: the dataset format's callers import them from here.
+from caml_seg.data.io import (  # noqa: F401
+    GRAY_PNG_PARAMS,
+    IMAGE_SPEC,
+    MAX_DEPTH_M,
+    PNG_SIGNATURE,
+    AtomicPath,
+    check_image,
+    decode_png,
+    depth_to_mm,
+    encode_png,
+    mm_to_depth,
+    read_png,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 from caml_seg.errors import DataError
 
 FORMAT = "caml-seg-dataset"
@@ -37,8 +51,6 @@ IGNORE_INDEX = 255
 MODALITIES = ("rgb", "depth")
 ROLES = ("ground", "aerial")
 IMAGE_KINDS = ("rgb", "depth", "label")
-#: dtype and channel count each image kind must have on disk.
-IMAGE_SPEC = {"rgb": (np.uint8, 3), "depth": (np.uint16, 1), "label": (np.uint8, 1)}
 #: keys of an agent's entry in write_frame() that are images, and where they go.
 IMAGE_KEYS = {
     "rgb": ("rgb", False),
@@ -47,140 +59,6 @@ IMAGE_KEYS = {
     "clean_rgb": ("rgb", True),
     "clean_depth": ("depth", True),
 }
-#: libpng settings for depth and labels: zlib level 1, run-length matching, the "Sub" filter (the
-#: fastest of libpng's strategies and filters on depth and labels here; docs/simulation.md).
-GRAY_PNG_PARAMS = [
-    cv2.IMWRITE_PNG_COMPRESSION, 1,
-    cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
-    cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
-]
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-#: 16-bit millimetres top out at 65.535 m.
-MAX_DEPTH_M = 65.535
-
-
-# --------------------------------------------------------------------------- images
-
-
-def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Metric depth (float, metres) to the format's uint16 millimetres; invalid, non-positive
-    and out-of-range values become 0."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    valid = np.isfinite(d) & (d > 0) & (d <= MAX_DEPTH_M)
-    mm = np.zeros(d.shape, dtype=np.uint16)
-    mm[valid] = np.rint(d[valid] * 1000.0).astype(np.uint16)
-    return mm
-
-
-def mm_to_depth(depth_mm: np.ndarray) -> np.ndarray:
-    """uint16 millimetres to float32 metres (0 stays 0 = invalid)."""
-    return np.asarray(depth_mm, dtype=np.float32) / 1000.0
-
-
-def encode_png(image: np.ndarray) -> bytes:
-    """PNG bytes of an RGB uint8 (H, W, 3) image, or a single-channel uint8/uint16 (H, W) one: the
-    format's one encoder for each kind of image (lossless; any PNG reader decodes them).
-
-    RGB goes through fpng (about 4x less CPU than libpng at its fastest settings on a 640x480 frame,
-    files ~10 % larger, and 3x the paired frames/s of the CoPeD import; docs/coped.md); fpng writes
-    only 8-bit colour, so depth and labels go through OpenCV's libpng with :data:`GRAY_PNG_PARAMS`.
-    """
-    img = np.ascontiguousarray(image)
-    if img.size and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3:
-        return fpng.from_ndarray(img)
-    if img.size and img.dtype in (np.uint8, np.uint16) and img.ndim == 2:
-        ok, buf = cv2.imencode(".png", img, GRAY_PNG_PARAMS)
-        if ok:
-            return buf.tobytes()
-    raise ValueError(f"encode_png takes an RGB uint8 (H, W, 3) or a 2-D uint8/uint16 image, not {img.dtype} {img.shape}")
-
-
-def decode_png(data: bytes, path: str | Path = "<bytes>") -> np.ndarray:
-    """Decode PNG bytes to RGB (H, W, 3) or (H, W); raises DataError naming ``path``."""
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if arr is None:
-        raise DataError(path, "not a readable PNG (corrupt or truncated)")
-    if arr.ndim == 3 and arr.shape[2] == 3:
-        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
-    elif arr.ndim == 3 and arr.shape[2] == 4:
-        raise DataError(path, "has 4 channels (RGBA); expected RGB")
-    return arr
-
-
-def _png_is_complete(data: bytes) -> bool:
-    # libpng happily returns a partially decoded image for some truncations; the IEND chunk
-    # at the very end is the format's own completeness marker.
-    return data[:8] == PNG_SIGNATURE and data[-12:-8] == b"\x00\x00\x00\x00" and data[-8:-4] == b"IEND"
-
-
-def read_png(path: str | Path, kind: str | None = None) -> np.ndarray:
-    """Read a PNG, checking completeness and, when ``kind`` is given, dtype and channels."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise DataError(path, f"cannot be read ({exc.strerror or exc})") from None
-    if not _png_is_complete(data):
-        raise DataError(path, "not a complete PNG file (truncated or not PNG)")
-    arr = decode_png(data, path)
-    if kind is not None:
-        check_image(arr, kind, path)
-    return arr
-
-
-def check_image(arr: np.ndarray, kind: str, path: str | Path) -> None:
-    dtype, channels = IMAGE_SPEC[kind]
-    got_channels = 1 if arr.ndim == 2 else arr.shape[2]
-    if got_channels != channels:
-        raise DataError(path, f"{kind} image has {got_channels} channel(s), expected {channels}")
-    if arr.dtype != dtype:
-        raise DataError(path, f"{kind} image has dtype {arr.dtype}, expected {np.dtype(dtype).name}")
-
-
-class AtomicPath:
-    """A temporary sibling ``.NAME.tmpPID`` of ``path`` to write to, moved over ``path`` by
-    :meth:`commit` (or on leaving a ``with`` block normally) and removed by :meth:`discard` (or when
-    the block raises). The one place that renames files into place: every output of caml-seg goes
-    through it, so a reader never sees a half-written file, and a rerun's DatasetWriter removes the
-    leftovers of a killed one (``.*.tmp*``). ``make_parent=False`` skips creating the folder."""
-
-    def __init__(self, path: str | Path, make_parent: bool = True):
-        self.path = os.fspath(path)
-        folder, name = os.path.split(self.path)
-        if make_parent and folder:
-            os.makedirs(folder, exist_ok=True)
-        self.tmp = os.path.join(folder, f".{name}.tmp{os.getpid()}")
-
-    def commit(self) -> None:
-        os.replace(self.tmp, self.path)
-
-    def discard(self) -> None:
-        try:
-            os.unlink(self.tmp)
-        except FileNotFoundError:
-            pass
-
-    def __enter__(self) -> str:
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.commit()
-        else:
-            self.discard()
-
-
-def write_bytes_atomic(path: str | Path, data: bytes | memoryview, make_parent: bool = True) -> None:
-    """Write ``data`` to ``path`` through :class:`AtomicPath`.
-    ``make_parent=False`` skips creating the folder (a caller writing many files into one)."""
-    with AtomicPath(path, make_parent) as tmp, open(tmp, "wb") as f:
-        f.write(data)
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    write_bytes_atomic(path, (json.dumps(obj, indent=1) + "\n").encode())
-
-
 # --------------------------------------------------------------------------- validation
 
 
