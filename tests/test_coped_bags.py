@@ -480,3 +480,21 @@ def test_bad_labels(good_bags, tmp_path, capsys):
     (labels / "000000.png").unlink()
     cv2.imwrite(str(labels / "frame_a.png"), np.zeros((H, W), np.uint8))
     _fails(capsys, [*base, "--labels", str(labels), "--out", str(tmp_path / "o3")], "frame_a.png")
+
+
+def test_odometry_track_keeps_readable_finite_poses():
+    """Scan's odometry: stamp, frames and pose as written; a message cut short, or with a zero
+    quaternion, is counted as unreadable and left out."""
+    from caml_seg.coped.scan import _Tracks
+
+    raw = bytes(TS.serialize_ros1(odom(at(1.25), (1.5, -2.25, 0.125), 0.7, frame="wanda/odom"), "nav_msgs/msg/Odometry"))
+    zero_q = odom(at(1.5), (0.0, 0.0, 0.0), 0.0)
+    zero_q.pose.pose.orientation.w = 0.0
+    tracks = _Tracks(["/wanda/odom"])
+    for msg in (raw, raw[:3], raw[:20], raw[:-1], bytes(TS.serialize_ros1(zero_q, "nav_msgs/msg/Odometry"))):
+        tracks.add("/wanda/odom", msg)
+    o = tracks.odometry("/wanda/odom")
+    assert tracks.unreadable == 4
+    assert o.stamps_ns.tolist() == [at(1.25)] and (o.frame_id, o.child_frame_id) == ("wanda/odom", "base_link")
+    np.testing.assert_array_equal(o.positions, [[1.5, -2.25, 0.125]])
+    np.testing.assert_allclose(o.quats, [[0.0, 0.0, math.sin(0.35), math.cos(0.35)]], rtol=0, atol=1e-15)
