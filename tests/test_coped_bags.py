@@ -299,11 +299,11 @@ def test_worker_processes_write_what_the_main_process_writes(imported, tmp_path)
         assert (out / rel).read_bytes() == (inline / rel).read_bytes(), rel
 
 
-def test_frames_larger_than_a_slot_go_through_the_pipe(imported, tmp_path, monkeypatch):
-    from caml_seg.coped import importer
+def test_one_frame_per_task_writes_the_same(imported, tmp_path, monkeypatch):
+    from caml_seg.coped import frames
 
     out, _, root = imported
-    monkeypatch.setattr(importer, "SLOT_BYTES", 64)  # every frame is larger than that
+    monkeypatch.setattr(frames, "CHUNK", 1)  # the fixture's 6 frames went as tasks of 4 and 2
     big = tmp_path / "big"
     assert run_import(root / "bags", big, "--labels", str(root / "labels"), "--aerial-to-ground", "1,2,3,0,0,0,1",
                       "--workers", "2") == 0
@@ -482,14 +482,19 @@ def test_bad_labels(good_bags, tmp_path, capsys):
     _fails(capsys, [*base, "--labels", str(labels), "--out", str(tmp_path / "o3")], "frame_a.png")
 
 
-def test_odometry_parser_matches_rosbags():
-    from caml_seg.coped.images import CorruptImage
-    from caml_seg.coped.importer import deserialize, parse_odometry
+def test_odometry_track_keeps_readable_finite_poses():
+    """Scan's odometry: stamp, frames and pose as written; a message cut short, or with a zero
+    quaternion, is counted as unreadable and left out."""
+    from caml_seg.coped.scan import _Tracks
 
-    raw = TS.serialize_ros1(odom(at(1.25), (1.5, -2.25, 0.125), 0.7, frame="wanda/odom"), "nav_msgs/msg/Odometry")
-    msg = deserialize(raw, "nav_msgs/msg/Odometry")
-    p, o = msg.pose.pose.position, msg.pose.pose.orientation
-    assert parse_odometry(raw) == (at(1.25), "wanda/odom", "base_link", (p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
-    for cut in (3, 20, len(raw) - 1):  # too short for the message: unreadable, as rosbags finds it
-        with pytest.raises(CorruptImage):
-            parse_odometry(raw[:cut])
+    raw = bytes(TS.serialize_ros1(odom(at(1.25), (1.5, -2.25, 0.125), 0.7, frame="wanda/odom"), "nav_msgs/msg/Odometry"))
+    zero_q = odom(at(1.5), (0.0, 0.0, 0.0), 0.0)
+    zero_q.pose.pose.orientation.w = 0.0
+    tracks = _Tracks(["/wanda/odom"])
+    for msg in (raw, raw[:3], raw[:20], raw[:-1], bytes(TS.serialize_ros1(zero_q, "nav_msgs/msg/Odometry"))):
+        tracks.add("/wanda/odom", msg)
+    o = tracks.odometry("/wanda/odom")
+    assert tracks.unreadable == 4
+    assert o.stamps_ns.tolist() == [at(1.25)] and (o.frame_id, o.child_frame_id) == ("wanda/odom", "base_link")
+    np.testing.assert_array_equal(o.positions, [[1.5, -2.25, 0.125]])
+    np.testing.assert_allclose(o.quats, [[0.0, 0.0, math.sin(0.35), math.cos(0.35)]], rtol=0, atol=1e-15)

@@ -1,6 +1,7 @@
 """The caml-seg on-disk dataset format (DESIGN.md §3): writer, reader and validation.
 
-Torch-free on purpose: ``sim_worlds`` and the CoPeD importer write through this module.
+Torch-free on purpose: ``sim_worlds`` and the CoPeD importer write through this module. Its PNG
+encoding and atomic writes live in :mod:`caml_seg.data.io` (re-exported here).
 
 Layout::
 
@@ -19,17 +20,29 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
-import fpng
 import numpy as np
 
-from caml_seg.data.png import encode_gray_png
+# The image files and atomic writes, re-exported: the dataset format's callers import them from here.
+from caml_seg.data.io import (  # noqa: F401
+    GRAY_PNG_PARAMS,
+    IMAGE_SPEC,
+    MAX_DEPTH_M,
+    PNG_SIGNATURE,
+    AtomicPath,
+    check_image,
+    decode_png,
+    depth_to_mm,
+    encode_png,
+    mm_to_depth,
+    read_png,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 from caml_seg.errors import DataError
 
 FORMAT = "caml-seg-dataset"
@@ -38,8 +51,6 @@ IGNORE_INDEX = 255
 MODALITIES = ("rgb", "depth")
 ROLES = ("ground", "aerial")
 IMAGE_KINDS = ("rgb", "depth", "label")
-#: dtype and channel count each image kind must have on disk.
-IMAGE_SPEC = {"rgb": (np.uint8, 3), "depth": (np.uint16, 1), "label": (np.uint8, 1)}
 #: keys of an agent's entry in write_frame() that are images, and where they go.
 IMAGE_KEYS = {
     "rgb": ("rgb", False),
@@ -48,112 +59,6 @@ IMAGE_KEYS = {
     "clean_rgb": ("rgb", True),
     "clean_depth": ("depth", True),
 }
-#: libpng settings (zlib level 1 with run-length matching and the "sub" filter) for the CoPeD
-#: importer's optional libpng colour path; depth and labels are written by ``png.encode_gray_png``.
-PNG_PARAMS = [
-    cv2.IMWRITE_PNG_COMPRESSION, 1,
-    cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
-    cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
-]
-#: 16-bit millimetres top out at 65.535 m.
-MAX_DEPTH_M = 65.535
-
-
-# --------------------------------------------------------------------------- images
-
-
-def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Metric depth (float, metres) to the format's uint16 millimetres; invalid, non-positive
-    and out-of-range values become 0."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    valid = np.isfinite(d) & (d > 0) & (d <= MAX_DEPTH_M)
-    mm = np.zeros(d.shape, dtype=np.uint16)
-    mm[valid] = np.rint(d[valid] * 1000.0).astype(np.uint16)
-    return mm
-
-
-def mm_to_depth(depth_mm: np.ndarray) -> np.ndarray:
-    """uint16 millimetres to float32 metres (0 stays 0 = invalid)."""
-    return np.asarray(depth_mm, dtype=np.float32) / 1000.0
-
-
-def encode_png(image: np.ndarray) -> bytes:
-    """PNG bytes of an RGB uint8 (H, W, 3), or a single-channel uint8/uint16 (H, W) image.
-
-    RGB goes through fpng (lossless, about 9x faster than libpng at level 1 on a noisy image,
-    files about 14% larger); fpng writes only 8-bit colour, so depth and labels go through
-    :func:`caml_seg.data.png.encode_gray_png` (ISA-L deflate, 3-10x faster than libpng).
-    """
-    img = np.ascontiguousarray(image)
-    if img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8:
-        return fpng.from_ndarray(img)
-    if img.ndim == 2 and img.dtype in (np.uint8, np.uint16) and img.size:
-        return encode_gray_png(img)
-    ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
-    if not ok:
-        raise ValueError(f"could not encode image of shape {image.shape} and dtype {image.dtype} as PNG")
-    return buf.tobytes()
-
-
-def decode_png(data: bytes, path: str | Path = "<bytes>") -> np.ndarray:
-    """Decode PNG bytes to RGB (H, W, 3) or (H, W); raises DataError naming ``path``."""
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if arr is None:
-        raise DataError(path, "not a readable PNG (corrupt or truncated)")
-    if arr.ndim == 3 and arr.shape[2] == 3:
-        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
-    elif arr.ndim == 3 and arr.shape[2] == 4:
-        raise DataError(path, "has 4 channels (RGBA); expected RGB")
-    return arr
-
-
-def _png_is_complete(data: bytes) -> bool:
-    # libpng happily returns a partially decoded image for some truncations; the IEND chunk
-    # at the very end is the format's own completeness marker.
-    return data[:8] == b"\x89PNG\r\n\x1a\n" and data[-12:-8] == b"\x00\x00\x00\x00" and data[-8:-4] == b"IEND"
-
-
-def read_png(path: str | Path, kind: str | None = None) -> np.ndarray:
-    """Read a PNG, checking completeness and, when ``kind`` is given, dtype and channels."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise DataError(path, f"cannot be read ({exc.strerror or exc})") from None
-    if not _png_is_complete(data):
-        raise DataError(path, "not a complete PNG file (truncated or not PNG)")
-    arr = decode_png(data, path)
-    if kind is not None:
-        check_image(arr, kind, path)
-    return arr
-
-
-def check_image(arr: np.ndarray, kind: str, path: str | Path) -> None:
-    dtype, channels = IMAGE_SPEC[kind]
-    got_channels = 1 if arr.ndim == 2 else arr.shape[2]
-    if got_channels != channels:
-        raise DataError(path, f"{kind} image has {got_channels} channel(s), expected {channels}")
-    if arr.dtype != dtype:
-        raise DataError(path, f"{kind} image has dtype {arr.dtype}, expected {np.dtype(dtype).name}")
-
-
-def write_bytes_atomic(path: str | Path, data: bytes, make_parent: bool = True) -> None:
-    """Write ``data`` to ``path`` via a temporary sibling ``.NAME.tmpPID`` and a rename.
-    ``make_parent=False`` skips creating the folder (a caller writing many files into one)."""
-    path = os.fspath(path)
-    folder, name = os.path.split(path)
-    if make_parent and folder:
-        os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    write_bytes_atomic(path, (json.dumps(obj, indent=1) + "\n").encode())
-
-
 # --------------------------------------------------------------------------- validation
 
 
@@ -344,6 +249,38 @@ def image_path(root: Path, sequence: str, agent: str, kind: str, file: str, clea
 # --------------------------------------------------------------------------- writer
 
 
+class ImageFiles:
+    """Writes the image files of a dataset, each through :func:`write_bytes_atomic`, its folder made
+    once: a frame writes up to eight files, and pathlib and mkdir calls per file had cost as much as a
+    PNG encode (``sim_worlds.benchmark --breakdown``). :class:`DatasetWriter` writes its images with
+    one; a process that only writes images (the CoPeD importer's workers, which write a frame's
+    images before the main process appends its line with ``write_frame``) uses its own."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self._folders: dict[tuple, str] = {}
+
+    def write_png(self, sequence: str, agent: str, kind: str, file: str, png: bytes | memoryview,
+                  clean: bool = False) -> None:
+        """``png`` (encoded PNG bytes, written as they are) as the ``kind`` image ``file`` of ``agent``."""
+        if bytes(png[:8]) != PNG_SIGNATURE:
+            raise ValueError(f"{sequence}/{agent}/{kind}/{file}: data to write is not a PNG")
+        key = (sequence, agent, kind, clean)
+        folder = self._folders.get(key)
+        if folder is None:
+            path = image_path(self.root, sequence, agent, kind, "x", clean).parent
+            path.mkdir(parents=True, exist_ok=True)
+            folder = self._folders[key] = str(path)
+        write_bytes_atomic(f"{folder}/{file}.png", png, make_parent=False)
+
+    def write_image(self, sequence: str, agent: str, kind: str, file: str, image: np.ndarray,
+                    clean: bool = False) -> None:
+        """``image`` (checked against ``kind`` and encoded by :func:`encode_png`) as above."""
+        img = np.asarray(image)
+        check_image(img, kind, f"{sequence}/{agent}/{kind}")
+        self.write_png(sequence, agent, kind, file, encode_png(img), clean)
+
+
 class DatasetWriter:
     """Writes a dataset frame by frame; reopening an existing dataset resumes it.
 
@@ -395,7 +332,7 @@ class DatasetWriter:
             write_json_atomic(path, info)
         self._agents = {a.name for a in self.info.agents}
         self._done: dict[str, set[int]] = {}
-        self._folders: dict[tuple, str] = {}
+        self.images = ImageFiles(self.root)
 
     def _open_sequence(self, sequence: str) -> set[int]:
         if sequence in self._done:
@@ -420,18 +357,6 @@ class DatasetWriter:
         self._done[sequence] = done
         return done
 
-    def _write_image(self, sequence: str, agent: str, kind: str, clean: bool, file: str, data: bytes) -> None:
-        """``write_bytes_atomic`` for one image, its folder made once per writer: a frame writes
-        eight files, and pathlib and mkdir calls per file had cost as much as a PNG encode
-        (``sim_worlds.benchmark --breakdown``)."""
-        key = (sequence, agent, kind, clean)
-        folder = self._folders.get(key)
-        if folder is None:
-            path = image_path(self.root, sequence, agent, kind, "x", clean).parent
-            path.mkdir(parents=True, exist_ok=True)
-            folder = self._folders[key] = str(path)
-        write_bytes_atomic(f"{folder}/{file}.png", data, make_parent=False)
-
     def done_indices(self, sequence: str) -> set[int]:
         """Indices of the frames of ``sequence`` that are complete on disk."""
         return set(self._open_sequence(sequence))
@@ -455,7 +380,7 @@ class DatasetWriter:
                     continue
                 img = np.asarray(entry[key])
                 check_image(img, kind, f"{sequence}/{name}/{key}")
-                self._write_image(sequence, name, kind, clean, file, encode_png(img))
+                self.images.write_png(sequence, name, kind, file, encode_png(img), clean)
             record = {
                 "stamp": float(entry["stamp"]),
                 "file": file,
