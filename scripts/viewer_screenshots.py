@@ -11,10 +11,9 @@ recording, and saves the page. The viewer renders with Chromium's software raste
     python scripts/viewer_screenshots.py                        # train two small models first
     python scripts/viewer_screenshots.py --runs runs/fcn runs/caml --data datasets/indoor-s1
 
-Without ``--runs`` it trains FCN and CAML on the embedded default dataset with a few epochs
-(``--epochs``, about 5 minutes on a 2-core CPU) into ``--work`` and reuses them on later runs;
-give better runs to redraw the pictures with them. Needs ``apt-get install chromium`` and
-``pip install -e .[dev]`` (playwright).
+Without ``--runs`` it trains FCN and CAML on the embedded default dataset for a few epochs
+(``--epochs``) into ``--work``, and reuses them on later calls; give better runs to redraw the
+pictures with them. Needs ``apt-get install chromium`` and ``pip install -e .[dev]`` (playwright).
 """
 
 from __future__ import annotations
@@ -250,7 +249,11 @@ def train_runs(work: Path, epochs: int) -> list[Path]:
     runs = []
     for variant in ("fcn", "caml"):
         run = work / variant
-        if not (run / "student.pt").exists():
+        if (run / "student.pt").exists():
+            pass  # trained on an earlier call: reused
+        elif any(run.glob("*_last.pt")):  # interrupted: continue it
+            caml_seg("train", "--out", str(run), "--resume", f"epochs={epochs}", "progress=false")
+        else:
             caml_seg("train", "--variant", variant, "--out", str(run), f"epochs={epochs}", "progress=false")
         runs.append(run)
     return runs
@@ -273,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", help="dataset to show (default: the embedded default dataset)")
     p.add_argument("--runs", nargs=2, metavar="RUN", help="two trained runs to compare (default: train FCN and CAML)")
-    p.add_argument("--epochs", type=int, default=6, help="epochs of each stage when training (default 6)")
+    p.add_argument("--epochs", type=int, default=3, help="epochs of each stage when training (default 3)")
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "viewer-screenshots",
                    help="where the trained runs go (default runs/viewer-screenshots)")
     p.add_argument("--sequence", default=None,

@@ -237,11 +237,14 @@ def check_served(browser, args, ds: Path, models: list[str], tmp_path: Path, nam
     t0 = time.monotonic()
     seq = last_sequence(ds)  # one sequence: the viewer takes seconds a frame under the software rasterizer
     served = vs.Served([*args, "--sequences", seq])
-    try:
+
+    def check_listeners():
         listeners = listening_sockets(process_tree(served.proc.pid))
-        ports = {port for _, _, port in listeners}
-        assert {served.grpc_port, served.web_port} <= ports, listeners
+        assert {served.grpc_port, served.web_port} <= {port for _, _, port in listeners}, listeners
         assert all(is_loopback(addr) for _, addr, _ in listeners), f"listening beyond this machine: {listeners}"
+
+    try:
+        check_listeners()
         assert served.url.startswith(f"http://127.0.0.1:{served.web_port}/")
 
         frames = frames_on_disk(ds, seq)
@@ -274,6 +277,7 @@ def check_served(browser, args, ds: Path, models: list[str], tmp_path: Path, nam
         finally:
             Image.fromarray(viewer.screenshot()).save(tmp_path / f"{name}.png")  # kept when the test fails
         assert looks_drawn(stats), stats
+        check_listeners()  # and still nothing else, with a viewer connected
         print(f"{name}: console errors: {viewer.console_errors}")
         viewer.page.close()
         return {"stats": stats, "seconds": time.monotonic() - t0, "shape": img.shape}
