@@ -209,23 +209,21 @@ class Viewer:
                 rows[key] = rows.get(key, 0) + chunk.num_rows
         return rows
 
-    def wait_for_rows(self, entity: str, rows: int, timeout: float = 240.0, interval: float = 2.0) -> dict[str, int]:
-        """Polls the viewer's recording until ``entity`` has ``rows`` rows (every frame has arrived)."""
+    def wait_for_rows(self, expected: dict[str, int], timeout: float = 240.0, interval: float = 2.0) -> dict[str, int]:
+        """Polls the viewer's recording until each entity of ``expected`` has at least that many
+        rows (every frame has arrived), or ``timeout``; what the viewer holds then."""
         from playwright.sync_api import Error
 
         deadline = time.monotonic() + timeout
         while True:
             try:
                 held = self.entity_rows()
-            except Error as e:  # before the first data arrives: "No active recording to save"
-                if "No active recording" not in str(e):
+            except (Error, ValueError) as e:  # before the first data: no recording (store) yet
+                if "No active recording" not in str(e) and "No recording store" not in str(e):
                     raise
                 held = {}
-            if held.get(entity, 0) >= rows:
+            if all(held.get(k, 0) >= n for k, n in expected.items()) or time.monotonic() > deadline:
                 return held
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"the viewer holds {held.get(entity, 0)} of {rows} rows of {entity} "
-                                   f"after {timeout:.0f} s")
             time.sleep(interval)
 
     def save_png(self, path: Path, colours: int = 256) -> None:
@@ -234,7 +232,7 @@ class Viewer:
 
         img = Image.fromarray(self.screenshot()).quantize(colours, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        img.save(tmp, optimize=True)
+        img.save(tmp, format="PNG", optimize=True)
         os.replace(tmp, path)
 
 
@@ -263,7 +261,9 @@ def shoot(browser, args: list[str], out: Path, settle_s: float) -> None:
     served = Served(args)
     try:
         viewer = Viewer(browser, served.url, panels={"selection": "hidden"})
-        viewer.wait_for_rows("ground/rgb", served.frames, timeout=settle_s)
+        held = viewer.wait_for_rows({"ground/rgb": served.frames, "aerial/rgb": served.frames}, timeout=settle_s)
+        if held.get("ground/rgb", 0) < served.frames:
+            raise TimeoutError(f"the viewer received {held.get('ground/rgb', 0)} of {served.frames} frames")
         viewer.settle(timeout=settle_s)
         viewer.save_png(out)
         print(f"wrote {out} ({out.stat().st_size // 1024} KiB)")

@@ -250,9 +250,6 @@ def check_served(browser, args, ds: Path, models: list[str], tmp_path: Path, nam
         frames = frames_on_disk(ds, seq)
         assert served.frames == frames
         viewer = vs.Viewer(browser, served.url, width=WIDTH, height=HEIGHT, panels=ALL_HIDDEN)
-        held = viewer.wait_for_rows("ground/rgb", frames)
-        grpc = [(u, s) for u, s in viewer.responses if u.startswith(f"http://127.0.0.1:{served.grpc_port}/")]
-        assert any("MessageProxyService/ReadMessages" in u and s == 200 for u, s in grpc), viewer.responses
 
         roles = [a["role"] for a in json.loads((ds / "dataset.json").read_text())["agents"]]
         expected = {f"{r}/{m}": frames for r in roles for m in ("rgb", "depth")}
@@ -262,8 +259,12 @@ def check_served(browser, args, ds: Path, models: list[str], tmp_path: Path, nam
         for r in roles:
             expected[f"world/{r}/camera"] = expected[f"world/{r}/camera/image"] = frames
             expected[f"world/{r}/points/rgb"] = frames
+        held = viewer.wait_for_rows(expected)
         got = {k: held.get(k, 0) for k in expected}
         assert got == expected
+        # it came from the command's gRPC server on this machine
+        grpc = [(u, s) for u, s in viewer.responses if u.startswith(f"http://127.0.0.1:{served.grpc_port}/")]
+        assert any("MessageProxyService/ReadMessages" in u and s == 200 for u, s in grpc), viewer.responses
 
         colours = last_frame_colours(ds)
         stats = {}
