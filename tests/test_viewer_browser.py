@@ -162,24 +162,6 @@ def looks_drawn(stats) -> bool:
 # --------------------------------------------------------------------------- sockets
 
 
-def process_tree(pid: int) -> set[int]:
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                stat = Path(f"/proc/{entry}/stat").read_text()
-            except OSError:
-                continue
-            ppid = int(stat.rsplit(")", 1)[1].split()[1])
-            children.setdefault(ppid, []).append(int(entry))
-    tree, todo = set(), [pid]
-    while todo:
-        p = todo.pop()
-        tree.add(p)
-        todo.extend(children.get(p, []))
-    return tree
-
-
 def _address(hex_ip: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
     raw = bytes.fromhex(hex_ip)
     # the kernel prints each 32-bit word in host (little-endian) order
@@ -239,7 +221,7 @@ def check_served(browser, args, ds: Path, models: list[str], tmp_path: Path, nam
     served = vs.Served([*args, "--sequences", seq])
 
     def check_listeners():
-        listeners = listening_sockets(process_tree(served.proc.pid))
+        listeners = listening_sockets(vs.process_tree(served.proc.pid))
         assert {served.grpc_port, served.web_port} <= {port for _, _, port in listeners}, listeners
         assert all(is_loopback(addr) for _, addr, _ in listeners), f"listening beyond this machine: {listeners}"
 
@@ -279,11 +261,10 @@ def check_served(browser, args, ds: Path, models: list[str], tmp_path: Path, nam
             Image.fromarray(viewer.screenshot()).save(tmp_path / f"{name}.png")  # kept when the test fails
         assert looks_drawn(stats), stats
         check_listeners()  # and still nothing else, with a viewer connected
-        print(f"{name}: console errors: {viewer.console_errors}")
         viewer.page.close()
         return {"stats": stats, "seconds": time.monotonic() - t0, "shape": img.shape}
     finally:
-        tree = process_tree(served.proc.pid)
+        tree = vs.process_tree(served.proc.pid)
         assert served.stop() == 0, "".join(served.output)
         # SIGTERM ends the wait and the rerun server with it: nothing of the command is left
         assert not any(Path(f"/proc/{p}").exists() for p in tree - {served.proc.pid}), tree
