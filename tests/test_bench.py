@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from caml_seg.cli import main
 
 
@@ -9,7 +11,7 @@ def test_bench_json_contract_and_package_sizes(tmp_path, capsys):
     out = tmp_path / "bench.json"
     md = tmp_path / "bench.md"
     code = main(["bench", "--size", "64", "--variants", "fcn,caml", "--repeats", "1", "--train-batch", "1",
-                 "--device", "cpu", "--json", str(out), "--markdown", str(md)])
+                 "--device", "cpu", "--json", str(out), "--markdown", str(md), "--compare-precision", "64"])
     assert code == 0
     result = json.loads(out.read_text())
     assert result["size"] == [64, 64] and result["device"].startswith("cpu")
@@ -27,11 +29,34 @@ def test_bench_json_contract_and_package_sizes(tmp_path, capsys):
     # the CAML student has one more ResNet-18 trunk (11,176,512 parameters) than FCN, plus fusion
     assert rows["caml"]["params"] - rows["fcn"]["params"] > 11_176_512
     assert rows["caml"]["gflops_frame"] > 1.8 * rows["fcn"]["gflops_frame"]
+    # the fp32-vs-amp rows: one per variant and size, speed-ups the ratios of their own figures
+    prec = result["precision_rows"]
+    assert [(r["variant"], r["size"]) for r in prec] == [("fcn", 64), ("caml", 64)]
+    for r in prec:
+        assert r["train_speedup"] == pytest.approx(r["train_frames_per_s_amp"] / r["train_frames_per_s_fp32"])
+        assert r["eval_speedup"] == pytest.approx(r["eval_ms_frame_fp32"] / r["eval_ms_frame_amp"])
     table = md.read_text()
     assert "| caml |" in table and "| fcn |" in table
+    assert "| caml | 64² |" in table
     assert "| caml |" in capsys.readouterr().out
 
 
 def test_bench_rejects_unknown_variant(capsys):
     assert main(["bench", "--variants", "fcn,segformer"]) == 2
     assert "segformer" in capsys.readouterr().err
+
+
+def test_bench_train_run_times_two_real_runs(tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "e2e.json"
+    code = main(["bench", "--train-run", "fcn", "--size", "32", "--data", str(tiny_dataset), "--json", str(out),
+                 "epochs=1", "batch_size=4", "workers=0"])
+    assert code == 0
+    r = json.loads(out.read_text())
+    assert r["variant"] == "fcn" and len(r["seconds_fp32"]) == len(r["seconds_amp"]) == 1
+    assert r["speedup"] == pytest.approx(r["seconds_fp32"][0] / r["seconds_amp"][0])
+    assert "end to end" in capsys.readouterr().out
+
+
+def test_bench_train_run_refuses_to_override_what_it_compares(tiny_dataset, capsys):
+    assert main(["bench", "--train-run", "fcn", "--data", str(tiny_dataset), "amp=false"]) == 2
+    assert "amp" in capsys.readouterr().err
