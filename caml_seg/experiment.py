@@ -320,6 +320,14 @@ def main_cli(args) -> int:
     command = "caml-seg " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["experiment"] else "caml-seg experiment"
     if args.test_sequences < 0:
         raise UsageError(f"--test-sequences must be 0 or more, got {args.test_sequences}")
+    from caml_seg.train import resolve_config
+
+    size = resolve_config(args.preset, None, {"variant": "fcn"}, list(args.overrides))["size"]
+    if args.gen_size < size:
+        raise UsageError(f"--gen-size {args.gen_size} is below the training size={size} (preset {args.preset!r}"
+                         f"{' and overrides' if args.overrides else ''}): the images would be upsampled, which "
+                         f"adds no detail; generate at least at the training size (--gen-size {size}) or train "
+                         f"smaller (size={args.gen_size})")
     results = run_experiment(Path(args.out), worlds, seeds, args.frames, args.sequences, args.gen_size,
                              args.preset, list(args.overrides), data_seed=args.data_seed, progress=not args.quiet,
                              test_sequences=args.test_sequences)

@@ -15,7 +15,10 @@ so batches always have the same structure and models read the masks.
 Normalisation: RGB is scaled to [0, 1] and standardised with the ImageNet mean and std (what a
 torchvision ResNet-18 expects). Depth stays in metres with 0 meaning invalid; models normalise it.
 Resizing to the square side ``size``: RGB with area (down) or bilinear (up) interpolation, depth
-and labels with nearest neighbour so that no depth or class is invented at edges.
+and labels with centre-aligned nearest neighbour (``INTER_NEAREST_EXACT``: output pixel i takes
+the input pixel under its centre, (i + ½)·scale) so that no depth or class is invented at edges
+and both stay registered with the RGB (plain ``INTER_NEAREST`` samples floor(i·scale), up to
+(scale − 1)/2 px off: 0.67 px of the input at 224 → 96).
 
 With a :class:`FrameCache` attached, decoded and resized images are kept in memory (uint8 RGB,
 uint16 depth, uint8 labels at the training size) and later epochs only normalise and collate.
@@ -73,7 +76,7 @@ def resize(img: np.ndarray, size: int, kind: str) -> np.ndarray:
     if kind == "rgb":
         interp = cv2.INTER_AREA if size < min(h, w) else cv2.INTER_LINEAR
     else:
-        interp = cv2.INTER_NEAREST
+        interp = cv2.INTER_NEAREST_EXACT
     return cv2.resize(img, (size, size), interpolation=interp)
 
 
