@@ -258,10 +258,10 @@ def fence(scene, rng, x0, y0, x1, y1, mat, height=None, z_of=None) -> None:
     p.box(f, (0, 0, h / 2), (0.05, 0.05, h / 2), material=mat)
 
 
-def bench(scene, rng, x, y, yaw, mat, z0=0.0) -> None:
+def bench(scene, rng, x, y, yaw, mat, z0=0.0, half_length=(0.7, 1.0)) -> None:
     p = Placer(scene, x, y, yaw, z0)
     f = CLASS_ID["furniture"]
-    L = rng.uniform(0.7, 1.0)
+    L = rng.uniform(*half_length)
     p.box(f, (0, 0, 0.45), (0.22, L, 0.03), material=mat)
     p.box(f, (-0.2, 0, 0.75), (0.03, L, 0.18), material=mat)
     for sy in (-1, 1):
@@ -285,8 +285,38 @@ def lamp_post(scene, rng, x, y, z0=0.0) -> None:
     p = Placer(scene, x, y, 0.0, z0)
     o = CLASS_ID["other"]
     h = rng.uniform(3.5, 4.5)
-    p.part(o, "cylinder", (0.06, h / 2), (0, 0, h / 2), rgba=_rgba((0.2, 0.22, 0.24)))
-    p.part(o, "sphere", (0.18,), (0, 0, h + 0.1), rgba=_rgba((0.95, 0.95, 0.85)))
+    p.part(o, "cylinder", (0.16, 0.25), (0, 0, 0.25), rgba=_rgba((0.2, 0.22, 0.24)))  # base
+    p.part(o, "cylinder", (0.09, h / 2), (0, 0, h / 2), rgba=_rgba((0.2, 0.22, 0.24)))
+    p.part(o, "sphere", (0.2,), (0, 0, h + 0.1), rgba=_rgba((0.95, 0.95, 0.85)))
+
+
+def street_sign(scene, rng, x, y, yaw, z0=0.0) -> None:
+    """A post with a sign plate facing along local x (class other, like lamp posts)."""
+    p = Placer(scene, x, y, yaw, z0)
+    o = CLASS_ID["other"]
+    h = rng.uniform(2.0, 2.5)
+    p.part(o, "cylinder", (0.05, h / 2), (0, 0, h / 2), rgba=_rgba((0.6, 0.6, 0.62)))
+    col = [(0.85, 0.1, 0.1), (0.1, 0.35, 0.75), (0.95, 0.8, 0.1), (0.1, 0.5, 0.2)][int(rng.integers(4))]
+    p.box(o, (0.06, 0, h - 0.3), (0.02, rng.uniform(0.3, 0.45), rng.uniform(0.25, 0.4)), rgba=_rgba(col))
+
+
+def parked_robot(scene, rng, x, y, yaw, z0=0.0) -> None:
+    """A parked wheeled robot (a delivery robot outdoors, a lab UGV indoors; class other, like
+    the two robots of the dataset)."""
+    p = Placer(scene, x, y, yaw, z0)
+    o = CLASS_ID["other"]
+    s = rng.uniform(1.0, 1.5)
+    body = _rgba(jitter_color(rng, [(0.9, 0.9, 0.88), (0.25, 0.25, 0.28), (0.85, 0.45, 0.1), (0.2, 0.3, 0.5)]
+                              [int(rng.integers(4))], 0.05))
+    dark = _rgba((0.05, 0.05, 0.05))
+    p.box(o, (0, 0, 0.3 * s), (0.33 * s, 0.25 * s, 0.17 * s), rgba=body)
+    p.box(o, (-0.03 * s, 0, 0.5 * s), (0.25 * s, 0.2 * s, 0.04 * s), rgba=dark)
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            p.part(o, "cylinder", (0.1 * s, 0.035 * s), (sx * 0.22 * s, sy * 0.27 * s, 0.1 * s), _ROLL90, rgba=dark)
+    if rng.random() < 0.6:  # a mast with a sensor head
+        p.box(o, (0.2 * s, 0, 0.75 * s), (0.025, 0.025, 0.22 * s), rgba=dark)
+        p.box(o, (0.22 * s, 0, 0.98 * s), (0.04, 0.09, 0.04), rgba=body)
 
 
 def mailbox(scene, rng, x, y, yaw, z0=0.0) -> None:

@@ -157,11 +157,17 @@ def _furnish(scene, rng, room: _Room, back_y: float, facing: float, mats) -> Non
                 else:
                     assets.bin_(scene, rng, cx, cy)
                 break
-    for _ in range(int(rng.integers(1, 3))):  # people
+    for _ in range(int(rng.integers(1, 4))):  # people
         for _ in range(10):
             cx, cy = rng.uniform(room.x0 + 0.4, room.x1 - 0.4), rng.uniform(room.y0 + 0.4, room.y1 - 0.4)
             if room.take((cx - 0.35, cy - 0.35, cx + 0.35, cy + 0.35)):
                 assets.person(scene, rng, cx, cy, rng.uniform(0, 2 * math.pi))
+                break
+    if rng.random() < 0.6:  # a parked lab robot (class other, like the dataset's own robots)
+        for _ in range(10):
+            cx, cy = rng.uniform(room.x0 + 0.6, room.x1 - 0.6), rng.uniform(room.y0 + 0.6, room.y1 - 0.6)
+            if room.take((cx - 0.55, cy - 0.55, cx + 0.55, cy + 0.55)):
+                assets.parked_robot(scene, rng, cx, cy, rng.uniform(0, 2 * math.pi))
                 break
 
 
@@ -222,8 +228,10 @@ def build_indoor(rng: np.random.Generator) -> Scene:
             scene.goals.append((dx + dw / 2, side * 0.2))  # in front of the doorway, in the corridor
             corridor_keep.append((dx - 0.5, dx + dw + 0.5))
         _wall_x(scene, xa, xb, y_in, wmats[(side + 1) % 3], openings)
-    # Corridor clutter: people, crates and bins along the walls, away from the doorways.
-    for _ in range(int(rng.integers(3, 7))):
+    # Corridor clutter: one or two parked robots, then people, crates and bins along the walls,
+    # away from the doorways.
+    n_robots = int(rng.integers(1, 3))
+    for k in range(n_robots + int(rng.integers(3, 7))):
         for _ in range(20):
             x = rng.uniform(xa + 0.6, xb - 0.6)
             if all(not (a < x < b) for a, b in corridor_keep):
@@ -231,7 +239,9 @@ def build_indoor(rng: np.random.Generator) -> Scene:
                 side = rng.choice([-1, 1])
                 y = side * (cw / 2 - 0.3)
                 kind = rng.random()
-                if kind < 0.4:
+                if k < n_robots:
+                    assets.parked_robot(scene, rng, x, side * (cw / 2 - 0.45), rng.choice([0.0, math.pi]) + rng.uniform(-0.3, 0.3))
+                elif kind < 0.45:
                     assets.person(scene, rng, x, y * 0.6, rng.uniform(0, 2 * math.pi))
                 elif kind < 0.75:
                     assets.crate(scene, rng, x, y, rng.uniform(0, math.pi), _pick(rng, mats["boxes"]))

@@ -129,8 +129,20 @@ def _materials(scene, rng) -> dict:
     }
 
 
+def _spread(rng, n: int, lo: float, hi: float, gap: float, taken=()) -> list[float]:
+    """Up to ``n`` positions in [lo, hi] at least ``gap`` from each other and from ``taken``."""
+    out: list[float] = []
+    for _ in range(n * 20):
+        if len(out) == n:
+            break
+        x = float(rng.uniform(lo, hi))
+        if all(abs(x - t) >= gap for t in (*out, *taken)):
+            out.append(x)
+    return sorted(out)
+
+
 def build_outdoor(rng: np.random.Generator) -> Scene:
-    scene = Scene("outdoor", bounds=(-FLAT + 2, -FLAT + 2, FLAT - 2, FLAT - 2), zfar=120.0)
+    scene = Scene("outdoor", bounds=(-FLAT + 2, -FLAT + 0.5, FLAT - 2, FLAT - 2), zfar=120.0)
     scene.headlight = (rng.uniform(0.3, 0.45), rng.uniform(0.15, 0.3))
     sky_top = textures.jitter_color(rng, (0.35, 0.55, 0.85), 0.1)
     scene.sky = (sky_top, textures.jitter_color(rng, (0.85, 0.9, 0.95), 0.04))
@@ -144,23 +156,30 @@ def build_outdoor(rng: np.random.Generator) -> Scene:
     scene.box(road, (0, ry, 0.02), (FLAT + 6, rw, 0.02), material="asphalt")
     scene.box(road, (0, ry - rw - 0.9, 0.04), (FLAT + 6, 0.9, 0.04), material="paving")  # sidewalk across
     scene.box(road, (0, ry + rw + 0.9, 0.04), (FLAT + 6, 0.9, 0.04), material="paving")
-    n_houses = int(rng.integers(1, 4))
-    xs = [0.0] + [s * rng.uniform(15.0, 17.0) for s in (-1, 1)][: n_houses - 1]
+    y0 = ry + rw + 1.8  # the north sidewalk's outer edge, where the front yards begin
+    n_houses = int(rng.integers(2, 4))
+    xs = [0.0] + [s * rng.uniform(15.0, 17.0) for s in ((-1, 1) if rng.random() < 0.5 else (1, -1))][: n_houses - 1]
     houses = []
+    detours = []  # (x, [points]) side trips of the tour off the street: up a path to a door, up a driveway
     for i, hx in enumerate(xs):
         hy = rng.uniform(2.0, 4.0) if i == 0 else rng.uniform(3.0, 6.0)
         h = _house(scene, rng, hx + rng.uniform(-1, 1), hy, rng.uniform(-0.08, 0.08), {**m, "door": m["door"]})
         houses.append(h)
         dx, dy = h["door"]
         # paved path from the sidewalk to the door
-        y0 = ry + rw + 1.8
         scene.box(road, (dx, (y0 + dy + 1.0) / 2, 0.03), (0.6, (dy + 1.0 - y0) / 2, 0.03), material="paving")
+        detours.append((dx, [(dx, y0 - 0.4), (dx, y0 + 0.8), (dx, dy), (dx, y0 + 0.8), (dx, y0 - 0.4)]))
         # driveway beside the house, with a car on it
         side = 1 if rng.random() < 0.5 else -1
         gx = hx + side * (h["L"] / 2 + 2.2)
         scene.box(road, (gx, (y0 + hy) / 2, 0.025), (1.5, (hy - y0) / 2 + 1.0, 0.025), material="asphalt")
+        top = hy - 1.0
         if rng.random() < 0.85:
-            assets.car(scene, rng, gx, (y0 + hy) / 2 + rng.uniform(-1, 1), math.pi / 2 + rng.uniform(-0.08, 0.08), 0.05)
+            cy = (y0 + hy) / 2 + rng.uniform(-1, 1)
+            half_len, _ = assets.car(scene, rng, gx, cy, math.pi / 2 + rng.uniform(-0.08, 0.08), 0.05)
+            top = cy - half_len - 1.1
+        if top > y0 + 0.5:
+            detours.append((gx, [(gx, y0 - 0.4), (gx, top), (gx, y0 - 0.4)]))
         # front yard fence with a gap at the path
         if rng.random() < 0.8:
             fy = y0 + 0.5
@@ -179,27 +198,63 @@ def build_outdoor(rng: np.random.Generator) -> Scene:
     assets.garden_table(scene, rng, rng.uniform(-3, 3), by - 0.5, "timber")
     assets.bench(scene, rng, rng.uniform(4, 6), by, -math.pi / 2, "timber")
     scene.goals += [(-6.0, by - 1.0), (6.5, by - 2.0), (-h0["L"] / 2 - 2.5, 2.0), (h0["L"] / 2 + 2.5, 1.0)]
-    # parked cars at the kerb, people, bins, lamp posts
+    # a garden table in a front yard, seen from the street
+    fx, fw = houses[-1]["world"](0, 0)[0], houses[-1]["L"] / 2
+    assets.garden_table(scene, rng, fx + rng.choice([-1, 1]) * rng.uniform(1.5, fw), y0 + rng.uniform(2.2, 3.0), "timber")
+    # the street: cars parked at the south kerb, benches, lamp posts and signs on the sidewalks,
+    # people walking, delivery robots
+    kerb = _spread(rng, int(rng.integers(2, 5)), -16.0, 16.0, 6.5)
+    for cx in kerb:
+        assets.car(scene, rng, cx, ry - rw + 1.05, float(rng.choice([0.0, math.pi])), 0.04)
+    south = ry - rw - 0.9  # south sidewalk centre
+    lamps = list(np.arange(rng.uniform(-18.0, -12.0), 18.0, rng.uniform(7.0, 9.0)))
+    for lx in lamps:
+        assets.lamp_post(scene, rng, float(lx), south - 0.6, 0.08)
+    detour_xs = [d[0] for d in detours]
+    for lx in _spread(rng, int(rng.integers(2, 4)), -17.0, 17.0, 6.0, detour_xs):
+        assets.lamp_post(scene, rng, lx, ry + rw + 0.3, 0.08)
+    for bx in _spread(rng, int(rng.integers(1, 3)), -15.0, 15.0, 5.0, lamps):
+        assets.bench(scene, rng, bx, south - 0.5, math.pi / 2, "timber", 0.08, (1.0, 1.4))
+    for bx in _spread(rng, int(rng.integers(1, 3)), -15.0, 15.0, 4.0, detour_xs):
+        assets.bench(scene, rng, bx, y0 - 0.45, -math.pi / 2, "timber", 0.08, (1.0, 1.4))
+    # a picnic spot on the grass strip south of the street
+    for tx in _spread(rng, int(rng.integers(2, 4)), -15.0, 15.0, 7.0):
+        assets.garden_table(scene, rng, tx, south - 2.3, "timber")
+        assets.bench(scene, rng, tx + rng.choice([-1, 1]) * 2.4, south - 2.0, math.pi / 2, "timber", 0.0, (0.9, 1.2))
+    for sx in _spread(rng, int(rng.integers(2, 4)), -17.0, 17.0, 3.0, detour_xs):
+        assets.street_sign(scene, rng, sx, ry + rw + 0.25, float(rng.choice([0.0, math.pi])), 0.08)
+    n_people = int(rng.integers(5, 9))
+    for k in range(n_people):  # on both sidewalks, crossing the road, in the yards
+        px = rng.uniform(-15, 15)
+        py = [south + rng.uniform(-0.4, 0.4), ry + rw + rng.uniform(0.5, 1.4), ry + rng.uniform(-rw, rw) * 0.5,
+              y0 + rng.uniform(1.0, 2.5), south + rng.uniform(-0.4, 0.4), ry + rw + rng.uniform(0.5, 1.4),
+              by - 2.0, ry + rng.uniform(-rw, rw) * 0.5][k % 8]
+        assets.person(scene, rng, px, py, rng.uniform(0, 2 * math.pi), scene.ground_height(px, py))
     for _ in range(int(rng.integers(1, 3))):
-        assets.car(scene, rng, rng.uniform(-15, 15), ry - rw / 2 - 0.2, rng.choice([0.0, math.pi]), 0.04)
-    for k in range(int(rng.integers(2, 5))):
-        px = rng.uniform(-12, 12)
-        py = [ry + rw + 1.0, ry - rw - 0.9, by - 2.0, 0.5 - h0["W"]][k % 4]
-        assets.person(scene, rng, px, py, rng.uniform(0, 2 * math.pi), 0.04)
+        assets.parked_robot(scene, rng, rng.uniform(-15, 15), float(rng.choice([south, ry + rw + 0.9])),
+                            float(rng.choice([0.0, math.pi])), 0.08)
     for h in houses:
         bx, by_ = h["door"]
-        assets.bin_(scene, rng, bx + 1.8, ry + rw + 1.2, 0.04)
-        assets.mailbox(scene, rng, bx - 1.4, ry + rw + 1.4, 0.0, 0.04)
-    # clutter where the robot goes: bins, crates and boxes beside the places it visits
+        assets.bin_(scene, rng, bx + 1.8, ry + rw + 1.2, 0.08)
+        assets.mailbox(scene, rng, bx - 1.4, ry + rw + 1.4, 0.0, 0.08)
+    # clutter where the robot goes: bins, crates and boxes beside the places it visits (to the
+    # side, so that a path to a door stays open)
     for gx, gy in list(scene.goals):
-        a = rng.uniform(0, 2 * math.pi)
+        a = rng.choice([0.0, math.pi]) + rng.uniform(-0.4, 0.4)
         ox, oy = gx + 1.6 * math.cos(a), gy + 1.6 * math.sin(a)
         if rng.random() < 0.5:
             assets.bin_(scene, rng, ox, oy, 0.0)
         else:
             assets.crate(scene, rng, ox, oy, rng.uniform(0, math.pi), "timber")
-    for lx in np.arange(-18.0, 19.0, rng.uniform(11, 14)):
-        assets.lamp_post(scene, rng, float(lx), ry - rw - 1.5, 0.08)
+    # The tour: east along the north lane with the side trips up paths and driveways, back west
+    # along the south sidewalk (a closed loop; each sequence starts at a random point of it).
+    north = ry + rw * 0.45
+    route = [(-16.5, north)]
+    for x, pts in sorted(detours):
+        route += [(x, north)] + pts + [(x, north)]
+    route += [(16.5, north), (16.5, south)]
+    route += [(float(x), south) for x in np.linspace(16.5, -16.5, 6)[1:]]
+    scene.route = route
     # trees: some near the houses, more in the outskirts
     for _ in range(int(rng.integers(14, 24))):
         for _ in range(20):

@@ -133,16 +133,57 @@ def resample(pts: np.ndarray, spacing: float) -> np.ndarray:
     return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], 1)
 
 
+def _leg(occ: Occupancy, a, b, spacing: float) -> np.ndarray | None:
+    cells = occ.astar(a, b)
+    if cells is None:
+        return None
+    return resample(_smooth(occ, np.array(_shortcut(occ, cells))), spacing)
+
+
+def plan_route(scene: Scene, occ: Occupancy, rng: np.random.Generator, length: float, spacing: float) -> np.ndarray:
+    """A path of at least ``length`` metres along ``scene.route`` (a closed loop), from a random
+    waypoint in a random direction; waypoints that cannot be reached are skipped."""
+    pts = []
+    for p in scene.route:
+        q = p if occ.is_free(*p) else occ.nearest_free(*p)
+        if q is not None and (not pts or math.hypot(q[0] - pts[-1][0], q[1] - pts[-1][1]) > 0.3):
+            pts.append(q)
+    if len(pts) < 2:
+        raise RuntimeError(f"{scene.world} world has fewer than two reachable route points")
+    if rng.random() < 0.5:
+        pts = pts[::-1]
+    k = int(rng.integers(len(pts)))
+    cur = pts[k]
+    pieces = [np.array([cur])]
+    total, misses = 0.0, 0
+    while total < length and misses < len(pts):
+        k = (k + 1) % len(pts)
+        seg = _leg(occ, cur, pts[k], spacing)
+        if seg is None or len(seg) < 2:
+            misses += 1
+            continue
+        misses = 0
+        total += float(np.linalg.norm(np.diff(seg, axis=0), axis=1).sum())
+        pieces.append(seg[1:])
+        cur = pts[k]
+    if total < length:
+        raise RuntimeError(f"could not plan a {length:.0f} m tour along the {scene.world} world's route")
+    return resample(np.concatenate(pieces), spacing)
+
+
 def plan_tour(scene: Scene, rng: np.random.Generator, length: float, robot_radius: float = 0.4,
               spacing: float = 0.05) -> np.ndarray:
-    """A collision-free path of at least ``length`` metres visiting the scene's goals in random
-    order, sampled every ``spacing`` metres, shape (N, 2)."""
+    """A collision-free path of at least ``length`` metres, sampled every ``spacing`` metres,
+    shape (N, 2): along the scene's ``route`` when it has one, else visiting its goals in random
+    order."""
     occ = Occupancy(scene, robot_radius)
+    if scene.route:
+        return plan_route(scene, occ, rng, length, spacing)
     goals = [g for g in (occ.nearest_free(*g) for g in scene.goals) if g is not None]
     if len(goals) < 2:
         raise RuntimeError(f"{scene.world} world has fewer than two reachable goals")
-    # start at the scene's first goal (the front of the main house outdoors), then random order
-    order = [0] + [int(i) + 1 for i in rng.permutation(len(goals) - 1)]
+    # random order from a random goal (short sequences of one world start in different places)
+    order = [int(i) for i in rng.permutation(len(goals))]
     cur = goals[order[0]]
     pieces = [np.array([cur])]
     total = 0.0

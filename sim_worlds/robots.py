@@ -117,8 +117,7 @@ def plan_trajectories(scene: Scene, cfg: RobotConfig, rng: np.random.Generator, 
     path = plan_tour(scene, rng, length=cfg.ground_speed * duration * 1.3 + 4.0, robot_radius=cfg.robot_radius)
     steps = int(math.ceil(duration / sim_dt)) + 1
     g = drive(path, cfg.ground_speed, cfg.yaw_rate, sim_dt, steps)
-    hf = scene.heightfield
-    gz = np.array([max(0.0, hf.height_at(x, y)) if hf else 0.0 for x, y, _ in g])
+    gz = np.array([scene.ground_height(x, y) for x, y, _ in g])  # on the terrain, or on the sidewalk
     d = follow(g, gz, cfg, sim_dt, rng)
     pick = np.round((warm + np.arange(frames) * frame_dt) / sim_dt).astype(int)
     return Trajectories(ground=np.column_stack([g[pick, :2], gz[pick], g[pick, 2]]), drone=d[pick])

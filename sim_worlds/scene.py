@@ -16,6 +16,10 @@ from sim_worlds.mj import mujoco as mj
 
 #: Parts that reach below this height (m) block the ground robot.
 BLOCKING_HEIGHT = 1.2
+#: Parts whose top is at most this high above the ground (m) are driven over: paving, sidewalks
+#: with their kerb, floors. (At 0.03 m, the outdoor road, sidewalks and paths blocked the robot
+#: and the tours never left the yards.)
+DRIVE_OVER = 0.1
 
 
 def yaw_quat(yaw: float) -> list[float]:
@@ -160,6 +164,9 @@ class Scene:
     zfar: float = 60.0
     #: extra polygons (N, 2) the robot must not enter although no part stands there (e.g. hills)
     keep_out: list[np.ndarray] = field(default_factory=list)
+    #: a closed loop of waypoints (x, y) the tour follows in order from a random one (empty: the
+    #: tour visits ``goals`` in random order instead)
+    route: list[tuple] = field(default_factory=list)
 
     def add(self, part: Part) -> Part:
         self.parts.append(part)
@@ -178,9 +185,34 @@ class Scene:
             pts = p.world_points(meshes)
             zmin = pts[:, 2].min()
             ground = self.heightfield.height_at(p.pos[0], p.pos[1]) if self.heightfield else 0.0
-            if zmin - ground < BLOCKING_HEIGHT and pts[:, 2].max() - ground > 0.03:
+            if zmin - ground < BLOCKING_HEIGHT and pts[:, 2].max() - ground > DRIVE_OVER:
                 out.append(pts[:, :2])
         return out + list(self.keep_out)
+
+    def ground_height(self, x: float, y: float) -> float:
+        """Height (m) of what the robot's wheels stand on at (x, y): the terrain (0 without one) or
+        the top of a flat box part it drives over (a sidewalk, a driveway) there."""
+        base = self.heightfield.height_at(x, y) if self.heightfield else 0.0
+        top = base
+        for p in self._flat_boxes():
+            c, s = p.quat[0], p.quat[3]  # yaw-only quaternion: (cos θ/2, 0, 0, sin θ/2)
+            cos, sin = c * c - s * s, 2 * c * s
+            dx, dy = x - p.pos[0], y - p.pos[1]
+            if abs(cos * dx + sin * dy) <= p.size[0] and abs(-sin * dx + cos * dy) <= p.size[1]:
+                top = max(top, p.pos[2] + p.size[2])
+        return max(0.0, top)
+
+    def _flat_boxes(self) -> list[Part]:
+        if getattr(self, "_flat_cache", None) is None or self._flat_cache[0] != len(self.parts):
+            flat = []
+            for p in self.parts:
+                if p.type != "box" or abs(p.quat[1]) > 1e-9 or abs(p.quat[2]) > 1e-9:
+                    continue
+                ground = self.heightfield.height_at(p.pos[0], p.pos[1]) if self.heightfield else 0.0
+                if 0.0 < p.pos[2] + p.size[2] - ground <= DRIVE_OVER:
+                    flat.append(p)
+            self._flat_cache = (len(self.parts), flat)
+        return self._flat_cache[1]
 
 
 # --------------------------------------------------------------------------- robots
