@@ -119,9 +119,9 @@ class DepthNoise:
     sigma_z2: float = 0.01  # 1/m: σ(z) = sigma0 + sigma_z2·z²
     min_range: float = 0.3  # m
     max_range: float = 8.0  # m
-    edge_jump: float = 0.05  # relative depth step between neighbours that counts as an edge
+    edge_jump: float = 0.05  # relative depth step between neighbours at 224² that counts as an edge (× 224/size)
     edge_drop: float = 0.7  # probability that a pixel in the edge band is invalid
-    edge_width: float = 1.5  # px, width of the band either side of an edge
+    edge_width: float = 1.5  # px at 224² (× size/224), width of the band either side of an edge
     holes: float = 3.0  # mean number of blob holes per frame
     hole_radius: float = 0.035  # of the image size, mean blob radius
     dropout: float = 0.01  # scattered invalid pixels
@@ -130,13 +130,23 @@ class DepthNoise:
         """Configured axial σ (m) at depth ``z`` (m)."""
         return self.sigma0 + self.sigma_z2 * np.square(z)
 
-    def edge_band(self, z: np.ndarray) -> np.ndarray:
-        """uint8 0/1 mask of the pixels within ``edge_width`` (a square, scaled with the image) of a
-        depth discontinuity — a relative jump above ``edge_jump`` to a 4-neighbour — or of an
-        invalid (≤ 0) pixel."""
+    def edge_weight(self, z: np.ndarray) -> np.ndarray:
+        """float32 share (0–1) of each pixel that lies in the edge band, the same band in angle at
+        every image size.
+
+        A pixel is on an edge when the depth steps to a 4-neighbour by more than ``edge_jump``·z
+        at 224², or when it is invalid (≤ 0). The step between neighbours grows with the angle
+        between them, so at side S the threshold is ``edge_jump``·(224/S)·z: a surface seen at a
+        grazing angle (far floor, corridor walls) is an edge at every size or at none. The band
+        reaches round(``edge_width``) = 2 px beyond the edge pixels at 224², 3 px from the
+        discontinuity: at side S it reaches r = 3·S/224 − 1 px (Chebyshev) beyond them, the ring
+        at distance k holding the share clip(1 + r − k, 0, 1) (at 224²: 1 for k ≤ 2, else 0; at
+        96²: edge pixels 1, their neighbours 0.29).
+        """
         import cv2
 
         z = np.ascontiguousarray(z, dtype=np.float32)
+        scale = z.shape[0] / _REF_SIZE
         # largest absolute step to a 4-neighbour (none across the image border), computed as
         # max(max_n z_n − z, z − min_n z_n) over the pixel and its 4-neighbours
         cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
@@ -145,13 +155,20 @@ class DepthNoise:
         down = cv2.erode(z, cross)
         np.subtract(z, down, out=down)
         np.maximum(jump, down, out=jump)
-        edge = jump > self.edge_jump * np.maximum(z, np.float32(1e-3))
+        edge = jump > np.float32(self.edge_jump / scale) * np.maximum(z, np.float32(1e-3))
         edge |= ~(z > 0)
-        edge = edge.view(np.uint8)
-        width = int(round(self.edge_width * z.shape[0] / _REF_SIZE))
-        if width > 0:
-            edge = cv2.dilate(edge, np.ones((2 * width + 1, 2 * width + 1), np.uint8))
-        return edge
+        reach = (round(self.edge_width) + 1) * scale - 1.0  # r: px beyond the edge pixels
+        if reach <= -1.0:
+            return np.zeros(z.shape, np.float32)
+        # Chebyshev distance (px) to the nearest edge pixel: 0 on it, k on the k-th square ring
+        dist = cv2.distanceTransform((~edge).view(np.uint8), cv2.DIST_C, 3)
+        w = np.float32(1.0 + reach) - dist
+        np.clip(w, 0.0, 1.0, out=w)
+        return w
+
+    def edge_band(self, z: np.ndarray) -> np.ndarray:
+        """uint8 0/1 mask of the pixels that lie (partly) in the edge band (:meth:`edge_weight`)."""
+        return (self.edge_weight(z) > 0).view(np.uint8)
 
     def apply(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Noisy float32 depth in metres, 0 = invalid, from clean planar depth (0 = nothing hit)."""
@@ -160,19 +177,25 @@ class DepthNoise:
         z = np.ascontiguousarray(depth, dtype=np.float32)
         h, w = z.shape
         valid = z > 0
-        edge = self.edge_band(z)
-        # One uniform per pixel: an edge-band pixel is dropped with probability
-        # 1 − (1 − edge_drop)(1 − dropout) (band and scattered dropout are independent), any other
-        # with probability dropout.
+        weight = self.edge_weight(z)
+        # One uniform per pixel: a pixel with share c of its area in the edge band is dropped with
+        # probability 1 − (1 − c·edge_drop)(1 − dropout) (band and scattered dropout are
+        # independent): 1 − (1 − edge_drop)(1 − dropout) inside the band, dropout outside it.
         u = rng.random(z.shape, dtype=np.float32)
         p_edge = 1.0 - (1.0 - self.edge_drop) * (1.0 - self.dropout)
         drop = u < np.float32(self.dropout)
-        drop |= edge.view(bool) & (u < np.float32(p_edge))
+        drop |= (weight >= 1) & (u < np.float32(p_edge))
+        part = (weight > 0) & (weight < 1)
+        if part.any():  # the outer ring of the band at sizes other than 224² (only part of it in the band)
+            p_part = 1.0 - (1.0 - np.float32(self.edge_drop) * weight[part]) * np.float32(1.0 - self.dropout)
+            drop[part] |= u[part] < p_part
         marks = drop.view(np.uint8)
+        sub = 16  # blob centres and radii in 1/16 px (cv2's shift = 4), so that small images lose no hole area
         for _ in range(int(rng.poisson(self.holes))):
             cx, cy = rng.uniform(0, w), rng.uniform(0, h)
             rx, ry = (self.hole_radius * h * rng.uniform(0.5, 1.6) for _ in range(2))
-            cv2.ellipse(marks, (int(cx), int(cy)), (max(1, int(rx)), max(1, int(ry))), rng.uniform(0, 180), 0, 360, 1, -1)
+            cv2.ellipse(marks, (int((cx - 0.5) * sub), int((cy - 0.5) * sub)), (max(sub, int(rx * sub)), max(sub, int(ry * sub))),
+                        rng.uniform(0, 180), 0, 360, 1, -1, cv2.LINE_8, 4)
         # axial noise σ(z) = sigma0 + sigma_z2·z²
         noisy = np.square(z)
         noisy *= np.float32(self.sigma_z2)

@@ -228,31 +228,34 @@ def test_clean_depth_is_planar_depth_to_the_mm(dataset):
 
     world, root = dataset
     r, seq, frames = _frames(root)
-    f = next(f for f in frames if "ground" in f["agents"] and "drone" in f["agents"])
+    both = [f for f in frames if "ground" in f["agents"] and "drone" in f["agents"]]
     s = Settings(world=world, frames=FRAMES, size=SIZE, seed=3, fps=1.0)
     sim = SequenceSim(s, 0)
     try:
         c = sim.compiled
-        set_poses(sim.data, c, sim.traj.ground[f["index"]], sim.traj.drone[f["index"]])
         checked = 0
-        for agent, body in (("ground", "ground_robot"), ("drone", "drone")):
-            a = f["agents"][agent]
-            K, T = np.array(a["K"]), np.array(a["T_world_cam"])
-            stored = r.load(seq, f, agent, "depth", clean=agent == "ground").astype(float) / 1000
-            exclude = mj.mj_name2id(c.model, mj.mjtObj.mjOBJ_BODY, body)
-            geomid = np.zeros(1, np.int32)
-            for v in range(2, SIZE - 2, 5):
-                for u in range(2, SIZE - 2, 5):
-                    patch = stored[v - 1 : v + 2, u - 1 : u + 2]
-                    if (patch == 0).any() or patch.max() - patch.min() > 0.05:
-                        continue  # edges: a sub-pixel shift changes the hit
-                    ray = np.linalg.inv(K) @ np.array([u, v, 1.0])
-                    dirw = T[:3, :3] @ (ray / np.linalg.norm(ray))
-                    dist = mj.mj_ray(c.model, sim.data, T[:3, 3], dirw, None, 1, exclude, geomid)
-                    assert dist > 0
-                    planar = dist * (ray / np.linalg.norm(ray))[2]
-                    assert abs(planar - stored[v, u]) <= 0.0015, (agent, u, v, planar, stored[v, u])
-                    checked += 1
+        for f in both:  # frames until enough pixels away from edges and sky were checked
+            if checked > 150:
+                break
+            set_poses(sim.data, c, sim.traj.ground[f["index"]], sim.traj.drone[f["index"]])
+            for agent, body in (("ground", "ground_robot"), ("drone", "drone")):
+                a = f["agents"][agent]
+                K, T = np.array(a["K"]), np.array(a["T_world_cam"])
+                stored = r.load(seq, f, agent, "depth", clean=agent == "ground").astype(float) / 1000
+                exclude = mj.mj_name2id(c.model, mj.mjtObj.mjOBJ_BODY, body)
+                geomid = np.zeros(1, np.int32)
+                for v in range(2, SIZE - 2, 5):
+                    for u in range(2, SIZE - 2, 5):
+                        patch = stored[v - 1 : v + 2, u - 1 : u + 2]
+                        if (patch == 0).any() or patch.max() - patch.min() > 0.05:
+                            continue  # edges: a sub-pixel shift changes the hit
+                        ray = np.linalg.inv(K) @ np.array([u, v, 1.0])
+                        dirw = T[:3, :3] @ (ray / np.linalg.norm(ray))
+                        dist = mj.mj_ray(c.model, sim.data, T[:3, 3], dirw, None, 1, exclude, geomid)
+                        assert dist > 0
+                        planar = dist * (ray / np.linalg.norm(ray))[2]
+                        assert abs(planar - stored[v, u]) <= 0.0015, (agent, u, v, planar, stored[v, u])
+                        checked += 1
         assert checked > 100
     finally:
         sim.close()
