@@ -18,6 +18,7 @@ from caml_seg.errors import CamlSegError
 COMMANDS = [
     "generate",
     "check_data",
+    "stats",
     "import_coped",
     "train",
     "eval",

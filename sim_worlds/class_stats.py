@@ -97,8 +97,7 @@ class Stats:
         frames = ", ".join(f"{a}: {self.agents[a].frames} frames" for a in agents)
         if markdown:
             lines = [f"{self.title} ({frames})", "", "| " + " | ".join(head) + " |",
-                     "|" + "---:|" * 2 + "---:|" * (len(head) - 2)]
-            lines[3] = "|---:|---|" + "---:|" * (len(head) - 2)
+                     "|---:|---|" + "---:|" * (len(head) - 2)]
             lines += ["| " + " | ".join(r) + " |" for r in rows]
             return "\n".join(lines)
         widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(head)]
@@ -148,15 +147,16 @@ def simulated_stats(world: str, sequences: int, frames: int, size: int, seed: in
     return Stats(title, CLASSES, agents, "ground", list(WORLD_CLASSES[world]))
 
 
-def add_arguments(p: argparse.ArgumentParser, simulate: bool) -> None:
-    p.add_argument("dataset", nargs="?" if simulate else None, help="a caml-seg dataset folder")
-    if simulate:
-        p.add_argument("--world", choices=["indoor", "outdoor"], help="render this world instead of reading a dataset")
-        p.add_argument("--sequences", type=int, default=8, help="with --world: sequences (default: %(default)s)")
-        p.add_argument("--frames", type=int, default=20, help="with --world: frames per sequence (default: %(default)s)")
-        p.add_argument("--size", type=int, default=96, help="with --world: image side (default: %(default)s)")
-        p.add_argument("--seed", type=int, default=0, help="with --world: data seed (default: %(default)s)")
-        p.add_argument("--fps", type=float, default=5.0, help="with --world: frame rate (default: %(default)s)")
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``python -m sim_worlds.class_stats`` (``caml-seg stats`` has the same, less
+    the simulator's)."""
+    p.add_argument("dataset", nargs="?", help="a caml-seg dataset folder")
+    p.add_argument("--world", choices=["indoor", "outdoor"], help="render this world instead of reading a dataset")
+    p.add_argument("--sequences", type=int, default=8, help="with --world: sequences (default: %(default)s)")
+    p.add_argument("--frames", type=int, default=20, help="with --world: frames per sequence (default: %(default)s)")
+    p.add_argument("--size", type=int, default=96, help="with --world: image side (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="with --world: data seed (default: %(default)s)")
+    p.add_argument("--fps", type=float, default=5.0, help="with --world: frame rate (default: %(default)s)")
     p.add_argument("--markdown", action="store_true", help="print a markdown table")
     p.add_argument("--check", action="store_true",
                    help="exit 1 when a class the world declares is seen too rarely by the ego robot")
@@ -185,7 +185,7 @@ def report(stats: Stats, args) -> int:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_worlds.class_stats", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(p, simulate=True)
+    add_arguments(p)
     a = p.parse_args(argv)
     if (a.dataset is None) == (a.world is None):
         p.error("give a DATASET folder or --world (not both)")
