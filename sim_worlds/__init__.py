@@ -11,6 +11,6 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from sim_worlds.classes import CLASSES, WORLD_CLASSES, class_table  # noqa: E402
 from sim_worlds.noise import DepthNoise, NoiseConfig, RGBNoise  # noqa: E402
-from sim_worlds.pipeline import WORLDS, generate  # noqa: E402
+from sim_worlds.pipeline import GENERATOR_VERSION, WORLDS, generate  # noqa: E402
 
-__all__ = ["CLASSES", "WORLD_CLASSES", "WORLDS", "DepthNoise", "NoiseConfig", "RGBNoise", "class_table", "generate"]
+__all__ = ["CLASSES", "GENERATOR_VERSION", "WORLD_CLASSES", "WORLDS", "DepthNoise", "NoiseConfig", "RGBNoise", "class_table", "generate"]

@@ -26,6 +26,11 @@ AGENTS = [
     {"name": "drone", "role": "aerial", "modalities": ["rgb", "depth"]},
 ]
 _WORLD_KEY = {"indoor": 1, "outdoor": 2}
+#: Changes whenever the same settings give other worlds, tours or noise (written to
+#: ``meta.generator_version``, so that resuming a dataset of an older generator is refused rather
+#: than mixing its frames with new ones). 2: street tours outdoors, parked robots, random tour
+#: starts, size-independent depth noise.
+GENERATOR_VERSION = 2
 _LAYOUT, _ROBOTS, _CLOCKS, _FRAME = 0, 1, 2, 3
 
 
@@ -62,6 +67,7 @@ class Settings:
     def meta(self) -> dict:
         return {
             "generator": "sim_worlds",
+            "generator_version": GENERATOR_VERSION,
             "world": self.world,
             "seed": self.seed,
             "frames": self.frames,

@@ -12,7 +12,10 @@ from pathlib import Path
 
 #: What the default dataset is. Changing it changes the folder name, so old caches are not reused.
 DEFAULT_SETTINGS = {"world": "indoor", "frames": 60, "sequences": 5, "size": 128, "seed": 0}
-DEFAULT_NAME = "default-indoor-v1"
+#: Bumped whenever the generator's output for these settings changes (``sim_worlds.GENERATOR_VERSION``),
+#: so that a user's old copy is left alone and a new one generated beside it. v2: parked robots and
+#: more people indoors, tours from a random goal, size-independent depth noise.
+DEFAULT_NAME = "default-indoor-v2"
 
 
 def data_home() -> Path:
