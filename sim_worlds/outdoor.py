@@ -215,11 +215,11 @@ def build_outdoor(rng: np.random.Generator) -> Scene:
         assets.lamp_post(scene, rng, lx, ry + rw + 0.3, 0.08)
     for bx in _spread(rng, int(rng.integers(1, 3)), -15.0, 15.0, 5.0, lamps):
         assets.bench(scene, rng, bx, south - 0.5, math.pi / 2, "timber", 0.08, (1.0, 1.4))
-    for bx in _spread(rng, int(rng.integers(1, 3)), -15.0, 15.0, 4.0, detour_xs):
+    for bx in _spread(rng, int(rng.integers(2, 4)), -15.0, 15.0, 4.0, detour_xs):
         assets.bench(scene, rng, bx, y0 - 0.45, -math.pi / 2, "timber", 0.08, (1.0, 1.4))
-    # a picnic spot on the grass strip south of the street
-    for tx in _spread(rng, int(rng.integers(2, 4)), -15.0, 15.0, 7.0):
-        assets.garden_table(scene, rng, tx, south - 2.3, "timber")
+    # picnic spots on the grass strip south of the street
+    for tx in _spread(rng, int(rng.integers(3, 5)), -15.0, 15.0, 6.0):
+        assets.garden_table(scene, rng, tx, south - 2.1, "timber")
         assets.bench(scene, rng, tx + rng.choice([-1, 1]) * 2.4, south - 2.0, math.pi / 2, "timber", 0.0, (0.9, 1.2))
     for sx in _spread(rng, int(rng.integers(2, 4)), -17.0, 17.0, 3.0, detour_xs):
         assets.street_sign(scene, rng, sx, ry + rw + 0.25, float(rng.choice([0.0, math.pi])), 0.08)
