@@ -1,9 +1,14 @@
-"""The outdoor world: a house with its surroundings (after CoPeD's HOUSEA).
+"""The outdoor world: a street with houses (after CoPeD's HOUSEA).
 
 Grass-covered terrain (a height field, flat around the houses, hills beyond), a road with a
-dashed centre line, driveways and a paved path to the front door, one to three houses with
-gable roofs, windows, doors and chimneys, trees and bushes, parked cars, fences, garden
-furniture, bins, people and lamp posts. Background pixels are sky.
+dashed centre line and sidewalks, cars parked at the kerb, lamp posts, street signs, benches,
+picnic sets, people and delivery robots; two or three houses with gable roofs, windows, doors and
+chimneys, each with a paved path to its front door and a driveway (a car on most), fences, trees
+and bushes, garden furniture, bins and mailboxes. Background pixels are sky.
+
+The ground robot's tour (``Scene.route``) is a loop along the street: east along the road with
+side trips up each path to the front door and up each driveway, back west along the south
+sidewalk.
 """
 
 from __future__ import annotations
