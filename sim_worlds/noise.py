@@ -130,18 +130,20 @@ class DepthNoise:
         """Configured axial σ (m) at depth ``z`` (m)."""
         return self.sigma0 + self.sigma_z2 * np.square(z)
 
-    def edge_weight(self, z: np.ndarray) -> np.ndarray:
-        """float32 share (0–1) of each pixel that lies in the edge band, the same band in angle at
-        every image size.
+    def edge_rings(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """The edge band, the same in angle at every image size: ``(full, ring, share)``, uint8 0/1
+        masks of the pixels wholly in it and of those (one ring around them) only ``share`` of
+        whose area is in it (``ring`` None when there are none).
 
         A pixel is on an edge when the depth steps to a 4-neighbour by more than ``edge_jump``·z
         at 224², or when it is invalid (≤ 0). The step between neighbours grows with the angle
         between them, so at side S the threshold is ``edge_jump``·(224/S)·z: a surface seen at a
         grazing angle (far floor, corridor walls) is an edge at every size or at none. The band
         reaches round(``edge_width``) = 2 px beyond the edge pixels at 224², 3 px from the
-        discontinuity: at side S it reaches r = 3·S/224 − 1 px (Chebyshev) beyond them, the ring
-        at distance k holding the share clip(1 + r − k, 0, 1) (at 224²: 1 for k ≤ 2, else 0; at
-        96²: edge pixels 1, their neighbours 0.29).
+        discontinuity; at side S it reaches r = 3·S/224 − 1 px beyond them: the pixels within
+        floor(r) px (a square) are wholly in it, the next ring holds the share r − floor(r) (at
+        224²: 2 px and no ring; at 96²: the edge pixels, and their neighbours with share 0.29;
+        at 64²: a ring of the edge pixels themselves, share 0.86).
         """
         import cv2
 
@@ -157,18 +159,33 @@ class DepthNoise:
         np.maximum(jump, down, out=jump)
         edge = jump > np.float32(self.edge_jump / scale) * np.maximum(z, np.float32(1e-3))
         edge |= ~(z > 0)
+        edge = edge.view(np.uint8)
         reach = (round(self.edge_width) + 1) * scale - 1.0  # r: px beyond the edge pixels
         if reach <= -1.0:
-            return np.zeros(z.shape, np.float32)
-        # Chebyshev distance (px) to the nearest edge pixel: 0 on it, k on the k-th square ring
-        dist = cv2.distanceTransform((~edge).view(np.uint8), cv2.DIST_C, 3)
-        w = np.float32(1.0 + reach) - dist
-        np.clip(w, 0.0, 1.0, out=w)
+            return np.zeros_like(edge), None, 0.0
+        if reach < 0:
+            return np.zeros_like(edge), edge, 1.0 + reach
+        k = int(math.floor(reach + 1e-9))
+        full = cv2.dilate(edge, np.ones((2 * k + 1, 2 * k + 1), np.uint8)) if k > 0 else edge
+        share = reach - k
+        if share < 1e-6:
+            return full, None, 0.0
+        ring = cv2.dilate(full, np.ones((3, 3), np.uint8))
+        ring -= full
+        return full, ring, share
+
+    def edge_weight(self, z: np.ndarray) -> np.ndarray:
+        """float32 share (0–1) of each pixel's area that lies in the edge band (:meth:`edge_rings`)."""
+        full, ring, share = self.edge_rings(z)
+        w = full.astype(np.float32)
+        if ring is not None:
+            w += np.float32(share) * ring
         return w
 
     def edge_band(self, z: np.ndarray) -> np.ndarray:
-        """uint8 0/1 mask of the pixels that lie (partly) in the edge band (:meth:`edge_weight`)."""
-        return (self.edge_weight(z) > 0).view(np.uint8)
+        """uint8 0/1 mask of the pixels that lie (partly) in the edge band (:meth:`edge_rings`)."""
+        full, ring, _ = self.edge_rings(z)
+        return full if ring is None else full | ring
 
     def apply(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Noisy float32 depth in metres, 0 = invalid, from clean planar depth (0 = nothing hit)."""
@@ -177,18 +194,17 @@ class DepthNoise:
         z = np.ascontiguousarray(depth, dtype=np.float32)
         h, w = z.shape
         valid = z > 0
-        weight = self.edge_weight(z)
+        full, ring, share = self.edge_rings(z)
         # One uniform per pixel: a pixel with share c of its area in the edge band is dropped with
         # probability 1 − (1 − c·edge_drop)(1 − dropout) (band and scattered dropout are
         # independent): 1 − (1 − edge_drop)(1 − dropout) inside the band, dropout outside it.
         u = rng.random(z.shape, dtype=np.float32)
         p_edge = 1.0 - (1.0 - self.edge_drop) * (1.0 - self.dropout)
         drop = u < np.float32(self.dropout)
-        drop |= (weight >= 1) & (u < np.float32(p_edge))
-        part = (weight > 0) & (weight < 1)
-        if part.any():  # the outer ring of the band at sizes other than 224² (only part of it in the band)
-            p_part = 1.0 - (1.0 - np.float32(self.edge_drop) * weight[part]) * np.float32(1.0 - self.dropout)
-            drop[part] |= u[part] < p_part
+        drop |= full.view(bool) & (u < np.float32(p_edge))
+        if ring is not None:  # the band's outer ring at sizes other than 224², only partly in it
+            p_ring = 1.0 - (1.0 - self.edge_drop * share) * (1.0 - self.dropout)
+            drop |= ring.view(bool) & (u < np.float32(p_ring))
         marks = drop.view(np.uint8)
         sub = 16  # blob centres and radii in 1/16 px (cv2's shift = 4), so that small images lose no hole area
         for _ in range(int(rng.poisson(self.holes))):
