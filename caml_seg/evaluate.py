@@ -151,7 +151,7 @@ def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all",
 
 def run_cli(args) -> int:
     """``caml-seg eval`` (see caml_seg.commands.eval)."""
-    from caml_seg.metrics import format_table
+    from caml_seg.metrics import format_table, world_class_ids
 
     result, info, roles, mods, ds = evaluate(
         args.checkpoint, args.data, agents=_split_list(args.agents), modalities=_split_list(args.modalities),
@@ -170,7 +170,8 @@ def run_cli(args) -> int:
     write_eval(target, result, info, roles, mods, extra=extra)
     print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {frames} frames, "
           f"agents {','.join(roles)}, modalities {','.join(mods)}:")
-    print(format_table(result, [c["name"] for c in info["classes"]]))
+    world = world_class_ids(ds.reader.info.meta, len(info["classes"]))
+    print(format_table(result, [c["name"] for c in info["classes"]], world))
     if skips is not None:
         print(f"caml-seg eval: {skips.report()}", file=sys.stderr)
     print(f"wrote {target}")
@@ -228,22 +229,32 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
     return rows, info, ds
 
 
-def format_matrix(rows: list[dict], class_names: list[str]) -> str:
-    """A markdown table: one row per input subset, mIoU / aAcc / mAcc and each class's IoU (%)."""
+def format_matrix(rows: list[dict], class_names: list[str], world_ids: list[int] | None = None) -> str:
+    """A markdown table: one row per input subset, mIoU / aAcc / mAcc and each class's IoU (%).
+
+    Class columns: those :func:`~caml_seg.metrics.shown_classes` keeps for any row (the
+    world's classes, and others some row predicts, marked ``*``); ``—`` = undefined."""
+    from caml_seg.metrics import shown_classes
+
     def pct(x):
         return "—" if x is None or x != x else f"{100 * x:.1f}"
 
-    head = ["inputs present", "mIoU", "aAcc", "mAcc", *class_names]
+    ids = sorted({i for r in rows for i in shown_classes(r["iou"], world_ids)}) if rows else []
+    world = set(range(len(class_names)) if world_ids is None else world_ids)
+    head = ["inputs present", "mIoU", "aAcc", "mAcc", *(class_names[i] + ("" if i in world else " *") for i in ids)]
     lines = ["| " + " | ".join(head) + " |", "|---" + "|---:" * (len(head) - 1) + "|"]
     for r in rows:
-        cells = [r["name"], pct(r["miou"]), pct(r["aacc"]), pct(r["macc"]), *(pct(v) for v in r["iou"])]
+        cells = [r["name"], pct(r["miou"]), pct(r["aacc"]), pct(r["macc"]), *(pct(r["iou"][i]) for i in ids)]
         lines.append("| " + " | ".join(cells) + " |")
+    if any(i not in world for i in ids):
+        lines.append("\nclasses marked * are not in this dataset's world but are predicted (counted in mIoU)")
     return "\n".join(lines)
 
 
 def run_matrix_cli(args) -> int:
     """``caml-seg eval --matrix`` (see caml_seg.commands.eval)."""
-    from caml_seg.metrics import json_safe
+    from caml_seg.metrics import json_safe, world_class_ids
+
     rows, info, ds = evaluate_matrix(args.checkpoint, args.data, split=args.split, size=args.size,
                                      batch_size=args.batch_size, device=args.device, progress=not args.quiet,
                                      skip_bad=args.skip_bad, control=args.control)
@@ -260,7 +271,7 @@ def run_matrix_cli(args) -> int:
                                                                         for f, why in skips.frames.values()]})}))
     print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {frames} frames, "
           f"under every input subset it supports (IoU in %):")
-    print(format_matrix(rows, names))
+    print(format_matrix(rows, names, world_class_ids(ds.reader.info.meta, len(names))))
     if skips is not None:
         print(f"caml-seg eval: {skips.report()}", file=sys.stderr)
     print(f"wrote {target}")

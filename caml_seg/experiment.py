@@ -104,6 +104,8 @@ def run_experiment(out: Path, worlds: list[str], seeds: list[int], frames: int, 
 
     ``test_sequences`` > 0: every row is also evaluated on all frames of that many sequences per
     world generated with data seed ``data_seed + TEST_SEED_OFFSET``."""
+    from caml_seg.metrics import world_class_ids
+
     started = time.time()
     results: dict = {"worlds": {}, "seeds": seeds, "settings": {
         "frames": frames, "sequences": sequences, "gen_size": gen_size, "preset": preset,
@@ -113,8 +115,10 @@ def run_experiment(out: Path, worlds: list[str], seeds: list[int], frames: int, 
     test = {w: dataset_for(w, frames, test_sequences, gen_size, data_seed + TEST_SEED_OFFSET, progress)
             for w in worlds} if test_sequences > 0 else {}
     for world in worlds:
-        classes = json.loads((data[world] / "dataset.json").read_text())["classes"]
+        obj = json.loads((data[world] / "dataset.json").read_text())
+        classes = obj["classes"]
         results["worlds"][world] = {"data": str(data[world]), "classes": [c["name"] for c in classes],
+                                    "world_classes": world_class_ids(obj.get("meta"), len(classes)),
                                     "rows": {r[0]: [] for r in ROWS}, "curves": {}}
         if world in test:
             results["worlds"][world]["test"] = {"data": str(test[world]), "rows": {r[0]: [] for r in ROWS}}
@@ -289,13 +293,23 @@ def write_report(results: dict, path: Path, command: str) -> None:
         rows = _rows(results, w, split)
         lines += [f"## Per-class IoU (%), {w}, {where}, mean over seeds", "",
                   "| class | " + " | ".join(r[0] for r in ROWS) + " |", "|---|" + "---:|" * len(ROWS)]
+        world_ids = results["worlds"][w].get("world_classes")  # None in results.json written before it
+        marked = False
         for c, cname in enumerate(names):
             cells = []
             for row, *_ in ROWS:
                 vals = [r["iou"][c] for r in rows.get(row, [])]
                 cells.append(_fmt(_mean_std(vals)).split(" ±")[0])
-            if any(cell != "–" for cell in cells):  # classes of the other world never occur here
-                lines.append(f"| {cname} | " + " | ".join(cells) + " |")
+            defined = any(cell != "–" for cell in cells)
+            if world_ids is None and not defined:
+                continue  # older results: classes of the other world never occur here
+            if world_ids is not None and c not in world_ids and not defined:
+                continue  # a class of the other world that no row predicts
+            star = world_ids is not None and c not in world_ids
+            marked |= star
+            lines.append(f"| {cname}{' *' if star else ''} | " + " | ".join(cells) + " |")
+        if marked:
+            lines += ["", f"Classes marked * are not in the {w} world but are predicted (counted in mIoU)."]
         lines.append("")
     keep = ""
     if path.exists() and DISCUSSION_MARK in path.read_text():

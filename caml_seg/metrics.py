@@ -84,19 +84,55 @@ def json_safe(obj):
 
 
 def _pct(x) -> str:
-    return "nan" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}"
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}"
 
 
-def format_table(result: dict, class_names: list[str]) -> str:
-    """mmsegmentation-style per-class IoU/Acc table in percent, then aAcc, mIoU, mAcc."""
+def _undefined(x) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))
+
+
+def world_class_ids(meta: dict | None, num_classes: int) -> list[int] | None:
+    """The class ids a dataset's world declares (``meta.world_classes`` in dataset.json, which
+    ``caml-seg generate`` writes), or None when it declares none (then all its classes are its own).
+    Ids outside ``0..num_classes-1`` are dropped."""
+    ids = (meta or {}).get("world_classes")
+    if not isinstance(ids, list):
+        return None
+    return sorted({int(i) for i in ids if isinstance(i, int) and 0 <= i < num_classes})
+
+
+def shown_classes(ious: list, world_ids: list[int] | None) -> list[int]:
+    """The class ids a printed table has rows for: the world's classes (every class when the
+    world declares none), plus any other class whose IoU is defined, i.e. that some frame
+    predicts, so that every class counted in mIoU has its row. JSON outputs keep every class."""
+    if world_ids is None:
+        return list(range(len(ious)))
+    world = set(world_ids)
+    return [i for i, v in enumerate(ious) if i in world or not _undefined(v)]
+
+
+def format_table(result: dict, class_names: list[str], world_ids: list[int] | None = None) -> str:
+    """mmsegmentation-style per-class IoU/Acc table in percent, then aAcc, mIoU, mAcc.
+
+    Rows: :func:`shown_classes` (the world's classes, and any other class that is predicted,
+    marked ``*``). ``—`` marks a class in neither the labels nor the predictions; it is left out
+    of the means, as in mmsegmentation. The summary is the whole result's, whatever rows show."""
     names = [str(n) for n in class_names]
-    w = max([5, *map(len, names)])
+    ids = shown_classes(result["iou"], world_ids)
+    world = set(range(len(names)) if world_ids is None else world_ids)
+    labels = {i: names[i] + ("" if i in world else " *") for i in ids}
+    w = max([5, *map(len, labels.values())])
     line = f"+-{'-' * w}-+--------+--------+"
     rows = [line, f"| {'Class':<{w}} |    IoU |    Acc |", line]
-    for i, name in enumerate(names):
-        rows.append(f"| {name:<{w}} | {_pct(result['iou'][i]):>6} | {_pct(result['acc'][i]):>6} |")
+    for i in ids:
+        rows.append(f"| {labels[i]:<{w}} | {_pct(result['iou'][i]):>6} | {_pct(result['acc'][i]):>6} |")
     rows.append(line)
     summary = "+--------+--------+--------+\n|   aAcc |   mIoU |   mAcc |\n+--------+--------+--------+\n"
     summary += f"| {_pct(result['aacc']):>6} | {_pct(result['miou']):>6} | {_pct(result['macc']):>6} |\n"
     summary += "+--------+--------+--------+"
-    return "\n".join(rows) + "\n" + summary
+    notes = []
+    if any(_undefined(result["iou"][i]) for i in ids):
+        notes.append("— = in neither the labels nor the predictions of these frames (left out of the means)")
+    if any(i not in world for i in ids):
+        notes.append("classes marked * are not in this dataset's world but are predicted (counted in mIoU)")
+    return "\n".join(rows) + "\n" + summary + "".join("\n" + n for n in notes)

@@ -120,7 +120,7 @@ def test_table_prints_percentages_and_nan():
     r = cm.compute()  # IoU = [1/2, 1/2, nan]
     table = format_table(r, ["floor", "wall", "door"])
     rows = {line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| ")}
-    assert "50.00" in rows["floor"] and "nan" in rows["door"]
+    assert "50.00" in rows["floor"] and "—" in rows["door"]  # undefined: in neither truth nor prediction
     assert "66.67" in table  # aAcc = 2/3
     assert json_safe(r)["iou"][2] is None
 
