@@ -185,12 +185,29 @@ def stage_epochs(cfg: dict, stage: str) -> int:
 # --------------------------------------------------------------------------- data
 
 
-def split_sequences(sequences: list[str], cfg: dict) -> dict:
-    """Train/validation split by sequence (the last ones validate unless the config lists them)."""
+def split_sequences(sequences: list[str], cfg: dict, frame_indices=None) -> dict:
+    """Train/validation split by sequence (the last ones validate unless the config lists them).
+
+    A dataset of one sequence is split by frames instead: its last ``ceil(val_fraction · n)``
+    frames, one contiguous tail, validate and the frames before them train, written as the
+    selectors ``seq[:k]`` / ``seq[k:]`` (:func:`~caml_seg.data.torch_dataset.parse_selection`).
+    ``frame_indices(seq)`` gives that sequence's frame indices (needed only then). Its score is
+    optimistic: the held-out frames come from the world the model trained in.
+    """
+    from caml_seg.data.torch_dataset import parse_selection
+
     train, val = cfg["train_sequences"], cfg["val_sequences"]
     for name in (train or []) + (val or []):
-        if name not in sequences:
-            raise UsageError(f"sequence {name!r} is not in the dataset (it has {', '.join(sequences)})")
+        parse_selection(name, sequences)  # a name of the dataset or seq[lo:hi], else a UsageError
+    if val is None and train is None and len(sequences) == 1 and frame_indices is not None:
+        seq = sequences[0]
+        indices = sorted(frame_indices(seq))
+        if len(indices) < 2:
+            raise UsageError(f"the dataset has one sequence ({seq}) of {len(indices)} frame(s): nothing to hold "
+                             "out for validation; generate more frames or sequences")
+        k = min(len(indices) - 1, max(1, math.ceil(cfg["val_fraction"] * len(indices))))
+        cut = indices[-k]
+        return {"by": "frames", "train": [f"{seq}[:{cut}]"], "val": [f"{seq}[{cut}:]"]}
     if val is None:
         if len(sequences) < 2 and train is None:
             raise UsageError(
@@ -708,7 +725,7 @@ def _train(cfg: dict, resume: bool, device) -> Path:
 
     from caml_seg.data.torch_dataset import FrameCache, SegmentationDataset, SkipLog
     from caml_seg.evaluate import write_eval
-    from caml_seg.metrics import format_table
+    from caml_seg.metrics import format_table, world_class_ids
     from caml_seg.models import load_checkpoint, stages_of
     from caml_seg.models.checkpoint import check_classes
 
@@ -730,10 +747,18 @@ def _train(cfg: dict, resume: bool, device) -> Path:
             cfg["data"] = str(ensure_default_dataset(progress=cfg["progress"]))
         cfg["data"] = distributed.broadcast_object(cfg["data"])
     data = Path(cfg["data"])
-    from caml_seg.data.format import load_info
+    from caml_seg.data.format import DatasetReader, load_info
 
     info = load_info(data)
-    split = split_sequences(info.sequences, cfg)
+    split = split_sequences(info.sequences, cfg, frame_indices=lambda seq: [
+        f["index"] for f in DatasetReader(data, skip_bad=bool(cfg["skip_bad"])).frames(seq)])
+    if split["by"] == "frames" and main:
+        seq, cut = split["val"][0].rstrip(":]").rsplit("[", 1)
+        print(f"caml-seg train: warning: {data} has a single sequence, so {seq}'s frames from {cut} on, a "
+              f"contiguous tail, are held out for validation ({split['val'][0]}) and the frames before them train "
+              f"({split['train'][0]}). Both come from the same world and tour, so the validation score is "
+              "optimistic; for a score on worlds the model has not seen, train on a dataset of several sequences "
+              "(caml-seg generate makes 5 by default).", file=sys.stderr, flush=True)
     cfg["run"] = {"split": split, "classes": [c["name"] for c in info.classes], "device": str(device),
                   "dataset": info.name, "torch": str(torch.__version__), "processes": distributed.world_size()}
     if main:
@@ -807,7 +832,7 @@ def _train(cfg: dict, resume: bool, device) -> Path:
                extra={"data": str(data), "split": "val", "sequences": split["val"], "checkpoint": minfo["path"]})
     print(f"\n{cfg['variant']} student on the validation split ({', '.join(split['val'])}), "
           f"inputs {', '.join(f'{r}/{m}' for r, m in minfo['inputs'])}:")
-    print(format_table(result, [c["name"] for c in minfo["classes"]]))
+    print(format_table(result, [c["name"] for c in minfo["classes"]], world_class_ids(info.meta, info.num_classes)))
     if skips is not None:
         print(f"caml-seg train: {skips.report()}", file=sys.stderr)
     print(f"run folder: {run_dir}", flush=True)

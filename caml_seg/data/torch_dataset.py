@@ -35,6 +35,7 @@ would reach the main process as a RuntimeError holding a traceback).
 from __future__ import annotations
 
 import os
+import re
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -75,6 +76,22 @@ def resize(img: np.ndarray, size: int, kind: str) -> np.ndarray:
     else:
         interp = cv2.INTER_NEAREST
     return cv2.resize(img, (size, size), interpolation=interp)
+
+
+_SLICE = re.compile(r"^(?P<seq>.+)\[(?P<lo>\d*):(?P<hi>\d*)\]$")
+
+
+def parse_selection(name: str, known: Sequence[str]) -> tuple[str, int | None, int | None]:
+    """``(sequence, lo, hi)`` of a sequence selector: ``seq`` (all its frames) or ``seq[lo:hi]``,
+    the frames of ``seq`` whose ``index`` is in ``lo <= index < hi`` (either bound may be left
+    out, as in a Python slice). A training split of a one-sequence dataset is written this way."""
+    if name in known:
+        return name, None, None
+    m = _SLICE.match(name)
+    if m is None or m["seq"] not in known:
+        raise UsageError(f"sequence {name!r} is not in the dataset (it has {', '.join(known)}; "
+                         "a part of one is written seq[first:end], e.g. seq_000[40:])")
+    return m["seq"], int(m["lo"]) if m["lo"] else None, int(m["hi"]) if m["hi"] else None
 
 
 def resolve_roles(reader: DatasetReader, names_or_roles: Sequence[str]) -> list[str]:
@@ -174,13 +191,16 @@ class SegmentationDataset(Dataset):
                 self.agent_of_role[role] = None  # the dataset has no such robot: always absent
         self.ego = info.ego
         seqs = list(sequences) if sequences is not None else info.sequences
-        unknown = [s for s in seqs if s not in info.sequences]
+        unknown = [s for s in seqs if s not in info.sequences and not _SLICE.match(s)]
         if unknown:
             raise UsageError(f"sequences {unknown} are not in {self.root} (it has {info.sequences})")
-        self.sequences = seqs
+        self.sequences = seqs  # as given: names, or seq[lo:hi] selectors (parse_selection)
         self.items: list[tuple[str, dict]] = []
-        for seq in seqs:
+        for name in seqs:
+            seq, lo, hi = parse_selection(name, info.sequences)
             for frame in self.reader.frames(seq):
+                if (lo is not None and frame["index"] < lo) or (hi is not None and frame["index"] >= hi):
+                    continue
                 ego = frame["agents"].get(self.ego)
                 if labeled_only and (
                     ego is None or not self.reader.path(seq, self.ego, "label", ego["file"]).exists()
