@@ -7,6 +7,10 @@ import json
 
 from caml_seg.errors import UsageError
 
+#: The defaults: those of the embedded default dataset (caml_seg.data.default.DEFAULT_SETTINGS, which
+#: a test compares; not imported here, as caml_seg.data would load numpy for every --help).
+DEFAULT_SETTINGS = {"world": "indoor", "frames": 60, "sequences": 5, "size": 128, "seed": 0}
+
 HELP = "generate a synthetic drone + ground-robot dataset in MuJoCo (indoor lab floor or outdoor house)"
 
 
@@ -14,18 +18,25 @@ def register(subparsers):
     p = subparsers.add_parser(
         "generate",
         help=HELP,
-        description=HELP + ". Deterministic for a given seed and settings, whatever --workers; "
-        "rerunning the same command resumes an interrupted run.",
+        description=HELP + ". With no options but --out it makes the dataset `caml-seg train` uses when "
+        "given no --data (5 sequences of 60 frames at 128², seed 0). Deterministic for a given seed and "
+        "settings, whatever --workers; rerunning the same command resumes an interrupted run.",
     )
-    p.add_argument("--world", choices=["indoor", "outdoor"], default="indoor", help="which world (default: indoor)")
-    p.add_argument("--frames", type=int, default=100, help="frames per sequence (default: 100)")
-    p.add_argument("--size", type=int, default=128, help="square image side in pixels (default: 128)")
-    p.add_argument("--seed", type=int, default=0, help="seed of layouts, looks, tours, noise and clocks (default: 0)")
-    p.add_argument("--out", required=True, help="output dataset folder")
-    p.add_argument("--sequences", type=int, default=1, help="number of sequences, each its own layout (default: 1)")
-    p.add_argument("--workers", type=int, default=1, help="processes; each writes whole sequences (default: 1)")
+    p.add_argument("--world", choices=["indoor", "outdoor"], default=DEFAULT_SETTINGS["world"],
+                   help="which world (default: %(default)s)")
+    p.add_argument("--frames", type=int, metavar="N", default=DEFAULT_SETTINGS["frames"],
+                   help="frames per sequence (default: %(default)s)")
+    p.add_argument("--size", type=int, metavar="S", default=DEFAULT_SETTINGS["size"],
+                   help="square image side in pixels (default: %(default)s)")
+    p.add_argument("--seed", type=int, metavar="K", default=DEFAULT_SETTINGS["seed"],
+                   help="seed of layouts, looks, tours, noise and clocks (default: %(default)s)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output dataset folder")
+    p.add_argument("--sequences", type=int, metavar="M", default=DEFAULT_SETTINGS["sequences"],
+                   help="number of sequences, each its own world layout and tour (default: %(default)s; "
+                        "caml-seg train validates on the last one, a world it did not train in)")
+    p.add_argument("--workers", type=int, default=1, metavar="W", help="processes; each writes whole sequences (default: 1)")
     p.add_argument("--shard", default=None, metavar="I/N", help="write only sequences I::N (for batch systems)")
-    p.add_argument("--fps", type=float, default=5.0, help="frame rate of the reference clock (default: 5)")
+    p.add_argument("--fps", type=float, default=5.0, metavar="F", help="frame rate of the reference clock (default: 5)")
     p.add_argument("--noise", type=float, default=1.0, metavar="SEVERITY",
                    help="ground-robot sensor noise severity: 0 = clean, 1 = default, 2 = twice as strong")
     p.add_argument("--noise-json", default=None, metavar="JSON",
