@@ -6,6 +6,11 @@ import argparse
 
 HELP = "evaluate a run or checkpoint: per-class IoU table and eval.json"
 EPILOG = """\
+Without --data, the run is evaluated on the validation frames of the dataset it was trained on
+(the dataset and split its config.yaml records): the score `caml-seg train` printed at its end.
+
+  caml-seg eval runs/fcn
+
 --agents and --modalities choose what is present at test time (agent names or roles); the rest
 is marked absent. For example the CAML student, trained with both robots, on the ground robot
 alone:
@@ -30,7 +35,8 @@ def register(subparsers):
     p = subparsers.add_parser("eval", help=HELP, description=HELP + ".", epilog=EPILOG,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", metavar="RUN_OR_CKPT", help="run folder (its student.pt) or a .pt checkpoint")
-    p.add_argument("--data", metavar="DIR", required=True, help="dataset folder")
+    p.add_argument("--data", metavar="DIR",
+                   help="dataset folder (default: the one the run was trained on, with --split val)")
     p.add_argument("--agents", metavar="A[,B]", help="robots present, by name or role (default: all the model uses)")
     p.add_argument("--modalities", metavar="M[,N]", help="modalities present: rgb, depth (default: all it uses)")
     p.add_argument("--matrix", action="store_true",
@@ -38,12 +44,13 @@ def register(subparsers):
     p.add_argument("--control", action="store_true",
                    help="with --matrix: also evaluate with the drone's inputs from another frame (does it use them?)")
     p.add_argument("--json", metavar="FILE", help="where to write the result (default: eval.json beside the checkpoint)")
-    p.add_argument("--split", choices=["all", "train", "val"], default="all",
-                   help="all frames (default) or the run's recorded train/val sequences")
-    p.add_argument("--size", type=int, help="input side in pixels (default: the one it was trained at)")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--split", choices=["all", "train", "val"], default=None,
+                   help="all frames, or the run's recorded train/val frames (default: all with --data, else val)")
+    p.add_argument("--size", type=int, metavar="S", help="input side in pixels (default: the one it was trained at)")
+    p.add_argument("--batch-size", type=int, default=16, metavar="N", help="frames per forward pass (default: 16)")
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="processes that read and decode the images (default: 1; 0 = in this process)")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default: auto, cuda when there is one)")
     p.add_argument("--skip-bad", action="store_true",
                    help="skip frames with bad files (corrupt PNG, wrong size, labels outside the class table, ...) "
                         "and report them at the end, instead of stopping at the first")
@@ -52,9 +59,19 @@ def register(subparsers):
 
 
 def run(args) -> int:
+    import sys
+
+    from caml_seg.commands._runs import check_run_or_checkpoint, trained_on
     from caml_seg.errors import UsageError
     from caml_seg.evaluate import run_cli, run_matrix_cli
 
+    check_run_or_checkpoint(args.checkpoint)
+    if args.data is None:
+        args.data = trained_on(args.checkpoint)
+        args.split = args.split or "val"
+        print(f"caml-seg eval: on {args.data}, the dataset the run was trained on ({args.split} split; "
+              "--data DIR evaluates on another)", file=sys.stderr)
+    args.split = args.split or "all"
     if args.matrix:
         if args.agents or args.modalities:
             raise UsageError("--matrix evaluates every input subset: drop --agents and --modalities")

@@ -9,13 +9,16 @@ from caml_seg.viz.cli import add_frame_args, add_rerun_args
 HELP = "stream models' predictions, ground truth and errors to the Rerun viewer (and PNG strips)"
 EPILOG = """\
 examples:
+  caml-seg predict runs/fcn                  # on the data it trained on, to runs/fcn/predict.rrd
   caml-seg predict runs/fcn runs/aml runs/caml --data datasets/indoor-s1 --rerun save:/tmp/cmp.rrd
   caml-seg predict runs/caml/teacher.pt runs/caml --data datasets/indoor-s1 --rerun serve
   caml-seg predict runs/fcn runs/caml --data datasets/indoor-s1 --strips docs/strips --max-frames 8
 
 Each model gets a prediction layer over the ground robot's image, an error map and a per-frame
 mIoU curve; the final line per model is its mIoU over the frames shown (as `caml-seg eval`
-computes it). Models run at --size, by default the size they were trained at.
+computes it). Models run at --size, by default the size they were trained at. With neither
+--rerun nor --strips the recording is saved to predict.rrd in the first run's folder; open it
+with `rerun FILE`.
 """
 
 
@@ -24,7 +27,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoints", nargs="+", metavar="RUN_OR_CKPT",
                    help="run folders (their student.pt) or .pt checkpoints, one or more")
-    p.add_argument("--data", metavar="DIR", required=True, help="dataset folder")
+    p.add_argument("--data", metavar="DIR", help="dataset folder (default: the one the first run was trained on)")
     p.add_argument("--size", type=int, metavar="S", help="input side in pixels (default: the models' training size)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default auto)")
     p.add_argument("--threads", type=int, metavar="N",
@@ -51,13 +54,22 @@ def load_models(paths: list[str], dataset, device):
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from caml_seg.commands._runs import check_run_or_checkpoint, run_folder, trained_on
     from caml_seg.data.format import load_info
     from caml_seg.errors import UsageError
     from caml_seg.train import select_device
     from caml_seg.viz.cli import check_counts, run_stream
 
+    for path in args.checkpoints:
+        check_run_or_checkpoint(path)
+    if args.data is None:
+        args.data = trained_on(args.checkpoints[0])
+        print(f"caml-seg predict: on {args.data}, the dataset {args.checkpoints[0]} was trained on "
+              "(--data DIR shows another)", file=sys.stderr)
     if not args.rerun and not args.strips:
-        raise UsageError("nothing to do: give --rerun save:PATH|serve|spawn and/or --strips DIR")
+        args.rerun = f"save:{run_folder(args.checkpoints[0]) / 'predict.rrd'}"
     check_counts(args)
     if args.threads is not None:
         import torch
@@ -74,4 +86,7 @@ def run(args: argparse.Namespace) -> int:
             listed = ", ".join(f"{m.name} {m.info['size']}" for m in models)
             raise UsageError(f"the models were trained at different sizes ({listed}): choose one with --size")
         size = sizes[0]
-    return run_stream(args, dataset=args.data, models=models, size=size, device=device, title="predict")
+    code = run_stream(args, dataset=args.data, models=models, size=size, device=device, title="predict")
+    if args.rerun and args.rerun.startswith("save:"):
+        print(f"open the recording with: rerun {args.rerun[len('save:'):]}", file=sys.stderr)
+    return code

@@ -13,6 +13,8 @@ examples:
   caml-seg view datasets/indoor-s0 --rerun serve                    # open the printed URL
   caml-seg view datasets/coped --rerun spawn --every 10 --size 224
 
+With neither --rerun nor --strips the recording is saved to DATASET-NAME.rrd in the current
+folder (caml-seg view datasets/indoor-s0 writes indoor-s0.rrd); open it with `rerun FILE`.
 Images are shown at their own resolution unless --size resizes them (the way models see them).
 viz/README.md describes the views and the entity tree.
 """
@@ -29,9 +31,16 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from caml_seg.errors import UsageError
+    import sys
+    from pathlib import Path
+
+    from caml_seg.data.format import load_info
     from caml_seg.viz.cli import run_stream
 
+    load_info(args.dataset)  # a missing or broken dataset folder is reported before anything is written
     if not args.rerun and not args.strips:
-        raise UsageError("nothing to do: give --rerun save:PATH|serve|spawn and/or --strips DIR")
-    return run_stream(args, dataset=args.dataset, size=args.size, title="view")
+        args.rerun = f"save:{Path(args.dataset).resolve().name}.rrd"
+    code = run_stream(args, dataset=args.dataset, size=args.size, title="view")
+    if args.rerun and args.rerun.startswith("save:"):
+        print(f"open the recording with: rerun {args.rerun[len('save:'):]}", file=sys.stderr)
+    return code

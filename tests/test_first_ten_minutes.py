@@ -1,0 +1,132 @@
+"""What a newcomer types first: generate → train → eval → predict → view, each with its default
+options, in a fresh folder, as separate processes (the way a shell runs them). Only the sizes are
+made small (--frames, --size, epochs=, size=); everything else is the commands' defaults."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+from rerun.chunk import RrdReader
+
+from caml_seg.data.check import check_dataset
+from caml_seg.data.torch_dataset import SegmentationDataset
+from sim_worlds.classes import CLASSES, WORLD_CLASSES
+
+REPO = Path(__file__).resolve().parents[1]
+TRAIN_SMALL = ["epochs=1", "size=64", "progress=false"]
+
+
+def caml_seg(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    r = subprocess.run([sys.executable, "-m", "caml_seg", *args], cwd=cwd, env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, f"caml-seg {' '.join(args)} failed ({r.returncode}):\n{r.stdout}\n{r.stderr}"
+    assert "Traceback" not in r.stderr
+    return r
+
+
+def table_rows(text: str) -> dict[str, tuple[str, str]]:
+    """Class rows of the printed per-class table: name → (IoU, Acc) as printed."""
+    rows = {}
+    for line in text.splitlines():
+        if "aAcc" in line:
+            break  # the summary table follows
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and len(cells) == 3 and cells[0] != "Class":
+            rows[cells[0]] = (cells[1], cells[2])
+    return rows
+
+
+def printed_miou(text: str) -> float:
+    lines = text.splitlines()
+    i = next(k for k, ln in enumerate(lines) if "|   mIoU |" in ln)
+    return float(lines[i + 2].strip("|").split("|")[1])
+
+
+def images_logged(rrd: Path) -> dict[str, int]:
+    """entity path → number of images logged to it (rows with an image buffer; a Clear is not
+    one), read back with rerun's own reader."""
+    counts: dict[str, int] = {}
+    for chunk in RrdReader(rrd).stream():
+        rb = chunk.to_record_batch()
+        for field, col in zip(rb.schema, rb.columns, strict=True):
+            if field.name.endswith(":buffer"):
+                name = chunk.entity_path.lstrip("/")
+                counts[name] = counts.get(name, 0) + sum(v is not None for v in col.to_pylist())
+    return counts
+
+
+def test_the_default_chain_on_a_fresh_folder(tmp_path):
+    indoor = {c["name"] for c in CLASSES if c["id"] in WORLD_CLASSES["indoor"]}
+
+    # generate: default world, sequences, seed; only the frames and their size are small
+    caml_seg(tmp_path, "generate", "--frames", "3", "--size", "64", "--out", "d", "--no-progress")
+    data = tmp_path / "d"
+    assert check_dataset(data) == []  # the format's own validator
+    info = json.loads((data / "dataset.json").read_text())
+    assert info["sequences"] == [f"seq_{i:03d}" for i in range(5)] and info["meta"]["world"] == "indoor"
+    assert [len((data / s / "frames.jsonl").read_text().splitlines()) for s in info["sequences"]] == [3] * 5
+    labelled = {s: len(list((data / s / "ground" / "label").glob("*.png"))) for s in info["sequences"]}
+    assert all(n > 0 for n in labelled.values())
+
+    # train: no --out, so the run goes under runs/ in this folder
+    r = caml_seg(tmp_path, "train", "--variant", "fcn", "--data", "d", *TRAIN_SMALL)
+    (run,) = (tmp_path / "runs").iterdir()
+    assert re.search(rf"run folder: {re.escape(str(Path('runs') / run.name))}$", r.stdout.strip())
+    split = yaml.safe_load((run / "config.yaml").read_text())["run"]["split"]
+    assert split == {"by": "sequence", "train": info["sequences"][:4], "val": ["seq_004"]}
+    trained = json.loads((run / "eval.json").read_text())
+    assert len(trained["iou"]) == len(CLASSES)  # the JSON keeps every class, null where undefined
+    rows = table_rows(r.stdout)
+    # rows: the indoor classes, plus (marked *) any other class the model predicts
+    assert indoor <= set(rows)
+    for name in set(rows) - indoor:
+        assert name.endswith(" *") and trained["iou"][[c["name"] for c in CLASSES].index(name[:-2])] is not None
+    assert "nan" not in r.stdout
+    defined = [v for v in trained["iou"] if v is not None]
+    assert math.isclose(printed_miou(r.stdout), round(100 * sum(defined) / len(defined), 2), abs_tol=0.006)
+
+    # eval: with no --data it scores the validation frames of the dataset the run trained on
+    r = caml_seg(tmp_path, "eval", str(run.relative_to(tmp_path)), "--quiet")
+    ev = json.loads((run / "eval.json").read_text())
+    assert ev["split"] == "val" and ev["sequences"] == ["seq_004"] and ev["frames"] == labelled["seq_004"]
+    assert (tmp_path / ev["data"]).resolve() == data.resolve()
+    assert math.isclose(ev["miou"], trained["miou"], rel_tol=1e-9)  # the number train printed at its end
+    assert table_rows(r.stdout) == rows
+
+    # predict: with no --data and no --rerun, a recording in the run folder: a prediction for every
+    # frame with a ground image, the label wherever there is one
+    r = caml_seg(tmp_path, "predict", str(run.relative_to(tmp_path)), "--quiet")
+    counts = images_logged(run / "predict.rrd")
+    images, total = len(list(data.glob("seq_*/ground/rgb/*.png"))), sum(labelled.values())
+    assert counts[f"ground/pred/{run.name}"] == images and counts["ground/label"] == total
+    assert f"{run.name}: mIoU" in r.stdout and "rerun " in r.stderr
+
+    # view: with no --rerun, DATASET-NAME.rrd in this folder
+    caml_seg(tmp_path, "view", "d", "--quiet")
+    counts = images_logged(tmp_path / "d.rrd")
+    assert counts["ground/label"] == total and counts["aerial/rgb"] > 0
+
+
+def test_a_single_sequence_trains_with_a_contiguous_tail_held_out(tmp_path):
+    """The issue's own commands: generate --sequences 1, then train with no split settings."""
+    caml_seg(tmp_path, "generate", "--frames", "6", "--size", "64", "--sequences", "1", "--out", "d", "--no-progress")
+    r = caml_seg(tmp_path, "train", "--variant", "fcn", "--data", "d", "--out", "run", *TRAIN_SMALL)
+    assert "warning" in r.stderr and "optimistic" in r.stderr
+    split = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["run"]["split"]
+    # ceil(0.2 · 6) = 2 frames held out: the last two
+    assert split == {"by": "frames", "train": ["seq_000[:4]"], "val": ["seq_000[4:]"]}
+    train = SegmentationDataset(tmp_path / "d", sequences=split["train"], size=32)
+    val = SegmentationDataset(tmp_path / "d", sequences=split["val"], size=32)
+    assert [f["index"] for _, f in train.items] == [0, 1, 2, 3]
+    assert [f["index"] for _, f in val.items] == [4, 5]
+    r = caml_seg(tmp_path, "eval", "run", "--quiet")
+    ev = json.loads((tmp_path / "run" / "eval.json").read_text())
+    assert ev["frames"] == 2 and ev["sequences"] == ["seq_000[4:]"]
