@@ -39,3 +39,47 @@ def test_console_entry_point_runs_as_module(tmp_path):
     assert r.returncode == 2
     assert "dataset folder does not exist" in r.stdout
     assert "Traceback" not in r.stderr
+
+
+def test_generate_defaults_are_the_embedded_default_dataset():
+    from caml_seg.commands.generate import DEFAULT_SETTINGS
+    from caml_seg.data.default import DEFAULT_SETTINGS as EMBEDDED
+
+    assert DEFAULT_SETTINGS == EMBEDDED
+    args = build_parser().parse_args(["generate", "--out", "d"])
+    assert {k: getattr(args, k) for k in EMBEDDED} == EMBEDDED
+
+
+def _error(capsys, argv) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return err
+
+
+def test_a_newcomer_s_mistakes_say_what_to_do(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    data = tmp_path / "data"
+    (data / "seq_000").mkdir(parents=True)
+    (data / "dataset.json").write_text("{}")
+    stopped = tmp_path / "stopped"  # a run killed before its student's first epoch ended
+    stopped.mkdir()
+    (stopped / "config.yaml").write_text("variant: fcn\n")
+    for cmd in ("eval", "predict"):
+        err = _error(capsys, [cmd, str(empty)])
+        assert f"{empty}: is not a run folder (it has no student.pt)" in err and "caml-seg train --out" in err
+        err = _error(capsys, [cmd, str(data)])
+        assert f"{data}: is a dataset folder, not a run" in err and "--data" in err
+        err = _error(capsys, [cmd, str(stopped)])
+        assert "a run without a student.pt yet" in err and f"caml-seg train --out {stopped} --resume" in err
+        err = _error(capsys, [cmd, str(tmp_path / "nope")])
+        assert "checkpoint not found" in err
+    err = _error(capsys, ["train", "--data", str(data)])
+    assert "--variant" in err and "None" not in err and "fcn" in err
+    err = _error(capsys, ["train", "--variant", "fcn", "--data", str(empty), "--out", str(tmp_path / "r")])
+    assert "not a caml-seg dataset folder" in err and "caml-seg generate --out DIR" in err
+    err = _error(capsys, ["train", "--variant", "fcn", "--data", str(data / "seq_000"), "--out", str(tmp_path / "r")])
+    assert f"is a sequence of the dataset {data.resolve()}; give that folder" in err
+    err = _error(capsys, ["view", str(tmp_path / "nope")])
+    assert "dataset folder does not exist" in err and "caml-seg generate" in err

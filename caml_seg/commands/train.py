@@ -12,6 +12,11 @@ batch_size, lr, size, seed, workers, decoder (fcn32s|fcn16s|fcn8s|fcn4s), temper
 agent_dropout, val_fraction, val_sequences, device, threads; see caml_seg/configs/default.yaml.
 An unknown key is an error.
 
+Validation: the last ceil(val_fraction · n) sequences of the dataset (one of caml-seg generate's
+default 5), or the sequences val_sequences= lists. A dataset of a single sequence holds out its
+last frames instead, one contiguous tail, with a warning: they come from the world the model
+trained in, so that score is optimistic.
+
 examples:
   caml-seg train --variant prefusion                      # embedded default data, a few minutes on CPU
   caml-seg train --variant caml --data datasets/indoor-s0 --out runs/caml epochs=20 size=128
@@ -54,6 +59,9 @@ def run(args) -> int:
     from caml_seg.errors import DataError, UsageError
     from caml_seg.train import resolve_config, train
 
+    if not args.variant and not args.resume:
+        raise UsageError("choose what to train with --variant: fcn (ground RGB only), aml (ground RGB-D teacher), "
+                         "caml or prefusion (both robots); `caml-seg train --help` has examples")
     options = {"variant": args.variant, "data": args.data, "out": args.out, "teacher": args.teacher,
                "pretrained": args.pretrained, "skip_bad": args.skip_bad}
     preset = args.preset or "default"

@@ -323,12 +323,16 @@ class DatasetInfo:
 
 def load_info(root: str | Path) -> DatasetInfo:
     path = Path(root) / "dataset.json"
+    make = "make one with `caml-seg generate --out DIR` or `caml-seg import-coped ... --out DIR`"
     if not Path(root).is_dir():
-        raise DataError(root, "dataset folder does not exist")
+        raise DataError(root, f"dataset folder does not exist ({make})")
     try:
         obj = json.loads(path.read_text())
     except FileNotFoundError:
-        raise DataError(path, "missing: not a caml-seg dataset folder") from None
+        parent = Path(root).resolve().parent
+        if (parent / "dataset.json").is_file():
+            raise DataError(path, f"missing: {root} is a sequence of the dataset {parent}; give that folder") from None
+        raise DataError(path, f"missing: not a caml-seg dataset folder ({make})") from None
     except json.JSONDecodeError as exc:
         raise DataError(path, f"is not valid JSON ({exc})") from None
     return DatasetInfo.from_dict(obj, path)
