@@ -279,7 +279,7 @@ def test_png_encoders_are_lossless(encoder):
 def test_generate_coped_bag_then_import(tmp_path):
     """`generate --format coped-bag` → import-coped → check-data reproduces `generate`'s own frames
     (same seed; noise off, so JPEG is the only loss), in order."""
-    args = ["generate", "--world", "indoor", "--frames", "6", "--size", "32", "--seed", "3", "--noise", "0", "--no-progress"]
+    args = ["generate", "--world", "indoor", "--frames", "6", "--size", "32", "--seed", "3", "--noise", "0", "--sequences", "1", "--no-progress"]
     assert main([*args, "--out", str(tmp_path / "caml")]) == 0
     assert main([*args, "--out", str(tmp_path / "bags"), "--format", "coped-bag"]) == 0
     assert main(["import-coped", "--bags", str(tmp_path / "bags"), "--ground", "wanda", "--aerial", "race1",

@@ -281,7 +281,7 @@ def test_same_seed_is_byte_identical_whatever_the_workers_and_other_seed_differs
 def test_killed_generate_resumes_cleanly(tmp_path):
     out = tmp_path / "data"
     cmd = [sys.executable, "-m", "caml_seg", "generate", "--world", "outdoor", "--frames", "40", "--size", "64",
-           "--seed", "2", "--out", str(out), "--no-progress"]
+           "--seed", "2", "--sequences", "1", "--out", str(out), "--no-progress"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     frames = out / "seq_000" / "frames.jsonl"

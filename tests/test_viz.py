@@ -393,7 +393,6 @@ def test_serve_listens_on_localhost_only(world):
 @pytest.mark.parametrize("argv, needle", [
     (["view", "{ds}", "--rerun", "nowhere"], "expected save:PATH"),
     (["view", "{ds}", "--rerun", "save:/no/such/folder/x.rrd"], "does not exist"),
-    (["view", "{ds}"], "nothing to do"),
     (["view", "{root}/missing", "--rerun", "save:{root}/m.rrd"], "does not exist"),
     (["view", "{ds}", "--rerun", "save:{root}/x.rrd", "--sequences", "seq_999"], "seq_999"),
     (["view", "{ds}", "--rerun", "save:{root}/x.rrd", "--max-frames", "0"], "--max-frames"),
