@@ -218,10 +218,36 @@ def split_sequences(sequences: list[str], cfg: dict, frame_indices=None) -> dict
         k = max(1, math.ceil(cfg["val_fraction"] * len(sequences)))
         val = pool[-k:]
     if train is None:
-        train = [s for s in sequences if s not in val]
+        train = _complement(sequences, val)
     if not train:
         raise UsageError("no sequences left for training after the validation split")
     return {"by": "sequence", "train": list(train), "val": list(val)}
+
+
+def _complement(sequences: list[str], val: list[str]) -> list[str]:
+    """The selectors of every frame of ``sequences`` that ``val`` (names or ``seq[lo:hi]``) leaves out."""
+    from caml_seg.data.torch_dataset import parse_selection
+
+    taken: dict[str, list[tuple]] = {}
+    for name in val:
+        seq, lo, hi = parse_selection(name, sequences)
+        taken.setdefault(seq, []).append((lo or 0, hi))
+    out = []
+    for seq in sequences:
+        if seq not in taken:
+            out.append(seq)
+            continue
+        start = 0
+        for lo, hi in sorted(taken[seq], key=lambda r: r[0]):
+            if lo > start:
+                out.append(f"{seq}[{start or ''}:{lo}]")
+            if hi is None:
+                start = None
+                break
+            start = max(start, hi)
+        if start is not None:
+            out.append(f"{seq}[{start}:]" if start else seq)
+    return out
 
 
 def stage_needs(variant: str, stage: str, student_depth: bool = False) -> tuple[tuple[str, ...], tuple[str, ...]]:

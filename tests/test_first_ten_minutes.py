@@ -130,3 +130,24 @@ def test_a_single_sequence_trains_with_a_contiguous_tail_held_out(tmp_path):
     r = caml_seg(tmp_path, "eval", "run", "--quiet")
     ev = json.loads((tmp_path / "run" / "eval.json").read_text())
     assert ev["frames"] == 2 and ev["sequences"] == ["seq_000[4:]"]
+
+
+def test_split_of_one_sequence_by_hand():
+    import pytest
+
+    from caml_seg.errors import UsageError
+    from caml_seg.train import resolve_config, split_sequences
+
+    cfg = resolve_config("default", None, {"variant": "fcn"})
+    # 24 frames, val_fraction 0.2: ceil(4.8) = 5 held out, frames 19..23
+    assert split_sequences(["s"], cfg, lambda s: range(24)) == {"by": "frames", "train": ["s[:19]"], "val": ["s[19:]"]}
+    # the cut is a frame index, whatever the gaps between indices: 5 frames → 1 held out, index 8
+    assert split_sequences(["s"], cfg, lambda s: [8, 0, 4, 2, 6])["val"] == ["s[8:]"]
+    with pytest.raises(UsageError, match="nothing to hold out"):
+        split_sequences(["s"], cfg, lambda s: [0])
+    # several sequences: by sequence, as before (the last validates)
+    assert split_sequences(["a", "b", "c"], cfg, lambda s: range(9)) == {"by": "sequence", "train": ["a", "b"],
+                                                                         "val": ["c"]}
+    # a part of a sequence named for validation: the rest of it trains, nothing twice
+    cfg = resolve_config("default", None, {"variant": "fcn"}, ["val_sequences=s[10:20]"])
+    assert split_sequences(["s", "t"], cfg)["train"] == ["s[:10]", "s[20:]", "t"]
