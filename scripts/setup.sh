@@ -25,5 +25,6 @@ python3 -c 'import sys; sys.exit(0 if sys.version_info >= (3, 10) else 1)' || {
   echo "caml-seg setup: Python 3.10 or newer is needed (found $(python3 --version))" >&2; exit 1; }
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
-.venv/bin/python -m pip install --quiet -e ".${extra}"
+# the filter hides setuptools' informational "Editable installation." block (nothing to act on)
+PYTHONWARNINGS="ignore:Editable installation" .venv/bin/python -m pip install --quiet -e ".${extra}"
 echo "caml-seg setup: ready (.venv/bin/caml-seg)" >&2
