@@ -101,18 +101,20 @@ def test_the_default_chain_on_a_fresh_folder(tmp_path):
     assert math.isclose(ev["miou"], trained["miou"], rel_tol=1e-9)  # the number train printed at its end
     assert table_rows(r.stdout) == rows
 
-    # predict: with no --data and no --rerun, a recording in the run folder: a prediction for every
-    # frame with a ground image, the label wherever there is one
+    # predict: with no --data, --sequences or --rerun, a recording in the run folder of the validation
+    # sequence: a prediction for every frame with a ground image, the label wherever there is one;
+    # its mIoU over those frames is the one eval gave
     r = caml_seg(tmp_path, "predict", str(run.relative_to(tmp_path)), "--quiet")
     counts = images_logged(run / "predict.rrd")
-    images, total = len(list(data.glob("seq_*/ground/rgb/*.png"))), sum(labelled.values())
-    assert counts[f"ground/pred/{run.name}"] == images and counts["ground/label"] == total
-    assert f"{run.name}: mIoU" in r.stdout and "rerun " in r.stderr
+    images = len(list(data.glob("seq_004/ground/rgb/*.png")))
+    assert counts[f"ground/pred/{run.name}"] == images and counts["ground/label"] == labelled["seq_004"]
+    assert f"{run.name}: mIoU {100 * ev['miou']:.2f}% over {labelled['seq_004']} labelled frame(s)" in r.stdout
+    assert "rerun " in r.stderr
 
     # view: with no --rerun, DATASET-NAME.rrd in this folder
     caml_seg(tmp_path, "view", "d", "--quiet")
     counts = images_logged(tmp_path / "d.rrd")
-    assert counts["ground/label"] == total and counts["aerial/rgb"] > 0
+    assert counts["ground/label"] == sum(labelled.values()) and counts["aerial/rgb"] > 0
 
 
 def test_a_single_sequence_trains_with_a_contiguous_tail_held_out(tmp_path):

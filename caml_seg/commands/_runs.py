@@ -53,3 +53,17 @@ def trained_on(path: str | Path) -> str:
         raise UsageError(f"{path} was trained on {data}, which is not a dataset folder from here (moved, "
                          "or trained from another folder): give the dataset with --data DIR")
     return data
+
+
+def validation_sequences(path: str | Path) -> list[str] | None:
+    """The run's validation sequences when its split is by whole sequences, else None."""
+    import yaml
+
+    try:
+        split = yaml.safe_load((run_folder(path) / "config.yaml").read_text())["run"]["split"]
+    except (OSError, KeyError, TypeError, yaml.YAMLError):
+        return None
+    if not isinstance(split, dict) or split.get("by") != "sequence":
+        return None
+    val = split.get("val")
+    return list(val) if isinstance(val, list) and all(isinstance(s, str) and "[" not in s for s in val) else None

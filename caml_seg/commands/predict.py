@@ -9,16 +9,17 @@ from caml_seg.viz.cli import add_frame_args, add_rerun_args
 HELP = "stream models' predictions, ground truth and errors to the Rerun viewer (and PNG strips)"
 EPILOG = """\
 examples:
-  caml-seg predict runs/fcn                  # on the data it trained on, to runs/fcn/predict.rrd
+  caml-seg predict runs/fcn                  # its validation frames, to runs/fcn/predict.rrd
   caml-seg predict runs/fcn runs/aml runs/caml --data datasets/indoor-s1 --rerun save:/tmp/cmp.rrd
   caml-seg predict runs/caml/teacher.pt runs/caml --data datasets/indoor-s1 --rerun serve
   caml-seg predict runs/fcn runs/caml --data datasets/indoor-s1 --strips docs/strips --max-frames 8
 
 Each model gets a prediction layer over the ground robot's image, an error map and a per-frame
 mIoU curve; the final line per model is its mIoU over the frames shown (as `caml-seg eval`
-computes it). Models run at --size, by default the size they were trained at. With neither
---rerun nor --strips the recording is saved to predict.rrd in the first run's folder; open it
-with `rerun FILE`.
+computes it). Models run at --size, by default the size they were trained at. Without --data,
+the first run's dataset is shown, and of it (without --sequences) its validation sequences. With
+neither --rerun nor --strips the recording is saved to predict.rrd in the first run's folder;
+open it with `rerun FILE`.
 """
 
 
@@ -27,7 +28,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoints", nargs="+", metavar="RUN_OR_CKPT",
                    help="run folders (their student.pt) or .pt checkpoints, one or more")
-    p.add_argument("--data", metavar="DIR", help="dataset folder (default: the one the first run was trained on)")
+    p.add_argument("--data", metavar="DIR", help="dataset folder (default: the one the first run was trained on, its validation sequences)")
     p.add_argument("--size", type=int, metavar="S", help="input side in pixels (default: the models' training size)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default auto)")
     p.add_argument("--threads", type=int, metavar="N",
@@ -56,7 +57,7 @@ def load_models(paths: list[str], dataset, device):
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from caml_seg.commands._runs import check_run_or_checkpoint, run_folder, trained_on
+    from caml_seg.commands._runs import check_run_or_checkpoint, run_folder, trained_on, validation_sequences
     from caml_seg.data.format import load_info
     from caml_seg.errors import UsageError
     from caml_seg.train import select_device
@@ -66,8 +67,12 @@ def run(args: argparse.Namespace) -> int:
         check_run_or_checkpoint(path)
     if args.data is None:
         args.data = trained_on(args.checkpoints[0])
-        print(f"caml-seg predict: on {args.data}, the dataset {args.checkpoints[0]} was trained on "
-              "(--data DIR shows another)", file=sys.stderr)
+        where = f"{args.data}, the dataset {args.checkpoints[0]} was trained on"
+        val = validation_sequences(args.checkpoints[0]) if args.sequences is None else None
+        if val:
+            args.sequences = val
+            where = f"the validation sequence(s) {', '.join(val)} of " + where
+        print(f"caml-seg predict: on {where} (--data DIR and --sequences SEQ show others)", file=sys.stderr)
     if not args.rerun and not args.strips:
         args.rerun = f"save:{run_folder(args.checkpoints[0]) / 'predict.rrd'}"
     check_counts(args)
