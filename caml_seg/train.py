@@ -208,6 +208,8 @@ def split_sequences(sequences: list[str], cfg: dict, frame_indices=None) -> dict
         k = min(len(indices) - 1, max(1, math.ceil(cfg["val_fraction"] * len(indices))))
         cut = indices[-k]
         return {"by": "frames", "train": [f"{seq}[:{cut}]"], "val": [f"{seq}[{cut}:]"]}
+    if val is None and train is not None and any(name not in sequences for name in train):
+        val = _complement(sequences, train)  # train lists parts of sequences: the rest validates
     if val is None:
         if len(sequences) < 2 and train is None:
             raise UsageError(

@@ -153,3 +153,5 @@ def test_split_of_one_sequence_by_hand():
     # a part of a sequence named for validation: the rest of it trains, nothing twice
     cfg = resolve_config("default", None, {"variant": "fcn"}, ["val_sequences=s[10:20]"])
     assert split_sequences(["s", "t"], cfg)["train"] == ["s[:10]", "s[20:]", "t"]
+    cfg = resolve_config("default", None, {"variant": "fcn"}, ["train_sequences=s[:30]"])
+    assert split_sequences(["s"], cfg) == {"by": "sequence", "train": ["s[:30]"], "val": ["s[30:]"]}
