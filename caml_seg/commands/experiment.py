@@ -21,18 +21,18 @@ def register(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("experiment", help="train and compare every variant on both synthetic worlds over seeds",
                        description="Reproduce the paper's comparison on the synthetic worlds.", epilog=EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--worlds", default="indoor,outdoor", help="comma-separated (default: indoor,outdoor)")
-    p.add_argument("--seeds", default="0,1,2", help="training seeds, comma-separated (default: 0,1,2)")
-    p.add_argument("--frames", type=int, default=60, help="frames per generated sequence (default: 60)")
-    p.add_argument("--sequences", type=int, default=5, help="sequences per world (default: 5; the last validates)")
-    p.add_argument("--gen-size", type=int, default=128, help="rendered image side (default: 128)")
-    p.add_argument("--data-seed", type=int, default=0, help="seed of the generated worlds (default: 0)")
-    p.add_argument("--test-sequences", type=int, default=6,
+    p.add_argument("--worlds", metavar="W[,W]", default="indoor,outdoor", help="comma-separated (default: indoor,outdoor)")
+    p.add_argument("--seeds", metavar="K[,K]", default="0,1,2", help="training seeds, comma-separated (default: 0,1,2)")
+    p.add_argument("--frames", type=int, metavar="N", default=60, help="frames per generated sequence (default: 60)")
+    p.add_argument("--sequences", type=int, metavar="M", default=5, help="sequences per world (default: 5; the last validates)")
+    p.add_argument("--gen-size", type=int, metavar="S", default=128, help="rendered image side (default: 128)")
+    p.add_argument("--data-seed", type=int, metavar="K", default=0, help="seed of the generated worlds (default: 0)")
+    p.add_argument("--test-sequences", type=int, metavar="M", default=6,
                    help="sequences of held-out test worlds (data seed + 1000) every row is also evaluated on; "
                         "the headline table uses them (0 = validation only; default: %(default)s)")
-    p.add_argument("--preset", choices=["default", "paper"], default="default", help="training preset")
-    p.add_argument("--out", default="runs/experiment", help="folder for all runs (default: runs/experiment)")
-    p.add_argument("--results", default="docs/results.md", help="markdown report (default: docs/results.md)")
+    p.add_argument("--preset", choices=["default", "paper"], default="default", help="training preset: default (CPU-sized) or paper (224², 200 epochs; GPU)")
+    p.add_argument("--out", metavar="DIR", default="runs/experiment", help="folder for all runs (default: runs/experiment)")
+    p.add_argument("--results", metavar="FILE", default="docs/results.md", help="markdown report (default: docs/results.md)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="training config overrides for every run")
     return p

@@ -7,7 +7,8 @@ HELP = "parameter counts of a variant's teacher and student"
 
 def register(subparsers):
     p = subparsers.add_parser("info", help=HELP, description=HELP + ".")
-    p.add_argument("--variant", required=True, choices=["fcn", "aml", "caml", "prefusion"])
+    p.add_argument("--variant", required=True, choices=["fcn", "aml", "caml", "prefusion"],
+                   help="fcn: ground RGB only; aml: ground RGB-D teacher; caml, prefusion: both robots")
     p.add_argument("--num-classes", type=int, default=None, metavar="N",
                    help="classes of the head (default: the synthetic worlds' class table)")
     p.add_argument("--decoder", choices=["fcn32s", "fcn16s", "fcn8s", "fcn4s"], default="fcn32s",
