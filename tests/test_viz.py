@@ -216,8 +216,12 @@ def test_annotation_context_has_class_names_and_colours(predicted):
 
 
 def test_predictions_match_the_models_and_miou_matches_the_labels(predicted, world):
-    """Predictions read back equal the models run on the training Dataset's batches; per-frame
-    mIoU read back equals mIoU recomputed here from the label PNGs on disk."""
+    """Predictions read back equal the models run on the training Dataset's batches, in the
+    precision predict computes in by default (bf16 autocast on a CPU with native bf16, as training);
+    per-frame mIoU read back equals mIoU recomputed here from the label PNGs on disk."""
+    from caml_seg import precision
+
+    dtype = precision.autocast_dtype(torch.device("cpu"), True)
     _, rows = predicted
     ds = SegmentationDataset(world / "ds", size=64, labeled_only=False)
     from caml_seg.models import load_checkpoint
@@ -227,7 +231,7 @@ def test_predictions_match_the_models_and_miou_matches_the_labels(predicted, wor
         miou = {r["frame"]: r["Scalars:scalars"][0] for r in rows["/metrics/miou/fcn" if m == "fcn" else "/metrics/miou/caml"]}
         for f in range(len(ds)):
             batch = collate([ds[f]])
-            with torch.inference_mode():
+            with torch.inference_mode(), precision.autocast(torch.device("cpu"), dtype):
                 want = model(batch["inputs"], batch["present"]).argmax(1)[0].numpy()
             got, fmt = image_of(rows[f"/ground/pred/{m}"][f], "SegmentationImage")
             assert (fmt["width"], fmt["height"]) == (64, 64)
