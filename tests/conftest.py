@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import tiny_encoder  # noqa: F401 - registers encoder=tiny (tests only) in smp's encoder registry
 import torch
 
 # torchvision pulls in triton, which links its own LLVM. If MuJoCo's Mesa renderer (llvmpipe, also

@@ -10,9 +10,9 @@ import torch
 import torchvision
 
 from caml_seg.cli import main
-from caml_seg.errors import DataError
-from caml_seg.models import VARIANTS, build_model, count_params, stages_of
-from caml_seg.models.encoders import ResNet18Encoder, normalize_depth
+from caml_seg.errors import DataError, UsageError
+from caml_seg.models import VARIANTS, build_model, count_params, load_checkpoint, save_checkpoint, stages_of
+from caml_seg.models.encoders import make_encoder, normalize_depth, stages
 
 ROLES = ("ground", "aerial")
 
@@ -34,12 +34,66 @@ def test_student_parameter_counts_are_within_5_percent_of_the_paper(decoder):
 
 
 def test_resnet18_trunk_is_stride_32_with_torchvision_size():
-    enc = ResNet18Encoder(3).eval()
-    assert count_params(enc) == 11_176_512  # torchvision ResNet-18 without its fc layer
+    enc = make_encoder("resnet18", 3).eval()
+    ref = torchvision.models.resnet18(weights=None)
+    assert count_params(enc) == 11_176_512 == count_params(ref) - ref.fc.weight.numel() - ref.fc.bias.numel()
+    # torchvision's parameter names, so torchvision state dicts and older checkpoints load
+    assert set(enc.state_dict()) == set(ref.state_dict()) - {"fc.weight", "fc.bias"}
     with torch.no_grad():
-        out = enc(torch.zeros(1, 3, 224, 224))
+        out = stages(enc(torch.zeros(1, 3, 224, 224)))
     assert out["c5"].shape == (1, 512, 7, 7)
     assert out["c4"].shape == (1, 256, 14, 14) and out["c3"].shape == (1, 128, 28, 28)
+    depth = make_encoder("resnet18", 1)
+    assert depth.conv1.weight.shape == (64, 1, 7, 7) and count_params(depth) == 11_176_512 - 64 * 2 * 49
+
+
+@pytest.mark.parametrize("encoder", ["resnet34", "mobilenet_v2"])
+def test_another_smp_encoder_builds_trains_and_round_trips(encoder, tmp_path):
+    torch.manual_seed(0)
+    model = build_model("caml", "teacher", 5, decoder="fcn4s", encoder=encoder)
+    assert model.build_args["encoder"] == encoder
+    c5 = model.encoders["ground_rgb"].out_channels[-1]
+    assert model.decoder.block[0].in_channels == c5 == {"resnet34": 512, "mobilenet_v2": 1280}[encoder]
+    inputs, present = batch(b=2, size=64)
+    out = model(inputs, present)
+    assert out.shape == (2, 5, 64, 64)
+    out.square().mean().backward()
+    for name in ("ground_rgb", "aerial_depth"):
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.encoders[name].parameters()), name
+    save_checkpoint({"build": model.build_args, "inputs": [list(x) for x in model.inputs], "classes": [],
+                     "size": 64, "state_dict": model.state_dict()}, tmp_path / "m.pt")
+    loaded, info = load_checkpoint(tmp_path / "m.pt")
+    assert info["build"]["encoder"] == encoder
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values(), strict=True))
+
+
+def test_unknown_encoder_and_pretrained_with_another_encoder_are_usage_errors(tmp_path):
+    with pytest.raises(UsageError, match="unknown encoder 'resnet19'.*resnet18"):
+        build_model("fcn", "student", 5, encoder="resnet19")
+    with pytest.raises(UsageError, match="ResNet-18"):
+        build_model("fcn", "student", 5, encoder="resnet34", pretrained=tmp_path / "w.pth")
+
+
+def test_a_checkpoint_without_an_encoder_key_loads_as_resnet18(tmp_path):
+    torch.manual_seed(0)
+    model = build_model("aml", "teacher", 5)
+    build = {k: v for k, v in model.build_args.items() if k != "encoder"}  # as caml-seg wrote them before smp
+    save_checkpoint({"build": build, "inputs": [list(x) for x in model.inputs], "classes": [], "size": 64,
+                     "state_dict": model.state_dict()}, tmp_path / "old.pt")
+    loaded, info = load_checkpoint(tmp_path / "old.pt")
+    assert loaded.build_args["encoder"] == "resnet18"
+    assert torch.equal(loaded.encoders["ground_depth"].conv1.weight, model.encoders["ground_depth"].conv1.weight)
+
+
+def test_the_test_only_tiny_encoder_runs_every_variant():
+    inputs, present = batch(size=64)
+    for variant in VARIANTS:
+        for stage in stages_of(variant):
+            model = build_model(variant, stage, 6, decoder="fcn4s", encoder="tiny")
+            assert count_params(model) < 200_000
+            out = model(inputs, present)
+            assert out.shape == (2, 6, 64, 64)
+            out.mean().backward()
 
 
 def test_teachers_and_students_see_the_documented_inputs():
@@ -131,6 +185,10 @@ def test_pretrained_torchvision_weights_load_and_depth_conv1_is_the_rgb_mean(tmp
     torch.save(ref.state_dict(), path)
     model = build_model("aml", "teacher", 5, pretrained=path)
     rgb, depth = model.encoders["ground_rgb"], model.encoders["ground_depth"]
+    # the truth is the file: a weight read back from it lands on the same layer of the smp encoder
+    file = torch.load(path, weights_only=True)
+    assert torch.equal(rgb.layer2[1].conv2.weight, file["layer2.1.conv2.weight"])
+    assert torch.equal(depth.conv1.weight, file["conv1.weight"].mean(dim=1, keepdim=True))
     assert torch.equal(rgb.conv1.weight, ref.conv1.weight)
     assert torch.equal(rgb.layer4[1].bn2.running_var, ref.layer4[1].bn2.running_var)
     assert depth.conv1.weight.shape == (64, 1, 7, 7)

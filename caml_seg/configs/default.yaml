@@ -20,6 +20,8 @@ seed: 0
 
 # inputs and model
 size: 96                 # square input side in pixels
+encoder: resnet18        # segmentation-models-pytorch encoder of every input: resnet18 (the paper's) | resnet34 |
+                         # mobilenet_v2 | ... (smp.encoders.get_encoder_names(); never downloads weights)
 decoder: fcn4s           # fcn32s (the paper's) | fcn16s | fcn8s | fcn4s (adds the ego robot's stride-16/8/4 skips)
 heads: 8                 # heads of the RGB↔depth cross-attention
 depth_max: 20.0          # metres mapped to 1 by the log depth normalisation (models/encoders.py)

@@ -2,7 +2,8 @@
 
 Entry points::
 
-    build_model(variant, stage, num_classes, decoder="fcn32s", heads=8, depth_max=20.0, pretrained=None)
+    build_model(variant, stage, num_classes, decoder="fcn32s", heads=8, depth_max=20.0, pretrained=None,
+                encoder="resnet18")
     load_checkpoint(path_or_run_dir) -> (model, info)
     count_params(model) -> int
 
@@ -29,14 +30,18 @@ __all__ = [
 
 
 def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "fcn32s", heads: int = 8,
-                depth_max: float = 20.0, pretrained=None, inputs=None) -> CollaborativeSegmenter:
+                depth_max: float = 20.0, pretrained=None, inputs=None,
+                encoder: str = "resnet18") -> CollaborativeSegmenter:
     """The ``stage`` ("teacher" | "student") model of ``variant`` ("fcn" | "aml" | "caml" | "prefusion").
 
     ``decoder`` is "fcn32s" (the paper's) or "fcn16s"/"fcn8s"/"fcn4s" (with skips from the ego
     robot's RGB encoder, for small inputs; see :mod:`caml_seg.models.decoder`);
     ``pretrained`` a local torchvision ResNet-18 state-dict file loaded into every encoder;
     ``inputs`` ([(role, modality)]) replaces the stage's own inputs (e.g. an RGB-D student from
-    :func:`stage_inputs` with ``student_depth``); it is recorded in ``build_args``.
+    :func:`stage_inputs` with ``student_depth``); it is recorded in ``build_args``;
+    ``encoder`` a name in segmentation-models-pytorch's encoder registry (``resnet18``, the paper's;
+    ``resnet34``, ``mobilenet_v2``...; see :mod:`caml_seg.models.encoders`), recorded in
+    ``build_args`` (checkpoints without it are ``resnet18``).
     """
     from caml_seg.errors import UsageError
 
@@ -47,13 +52,16 @@ def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "f
     spec = VARIANTS[variant]
     if spec[stage] is None:
         raise UsageError(f"variant {variant!r} has no {stage} (it trains a single model, the student)")
+    if pretrained and encoder != "resnet18":
+        raise UsageError(f"pretrained= loads a torchvision ResNet-18 state dict; encoder={encoder!r} cannot take it "
+                         "(use encoder=resnet18)")
     custom = inputs is not None
     inputs = [tuple(x) for x in inputs] if custom else spec[stage]
     model = CollaborativeSegmenter(inputs, num_classes, fusion_order=spec["fusion_order"], decoder=decoder,
-                                   heads=heads, depth_max=depth_max)
+                                   heads=heads, depth_max=depth_max, encoder=encoder)
     model.variant, model.stage = variant, stage
     model.build_args = {"variant": variant, "stage": stage, "num_classes": int(num_classes), "decoder": decoder,
-                        "heads": int(heads), "depth_max": float(depth_max)}
+                        "heads": int(heads), "depth_max": float(depth_max), "encoder": str(encoder)}
     if custom:
         model.build_args["inputs"] = [list(x) for x in inputs]
     if pretrained:

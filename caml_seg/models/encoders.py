@@ -1,4 +1,15 @@
-"""Per-agent, per-modality encoders: a ResNet-18 trunk to stride 32 (7×7×512 at 224²).
+"""Per-agent, per-modality encoders from segmentation-models-pytorch's encoder registry.
+
+``make_encoder(name, in_channels)`` is ``segmentation_models_pytorch.encoders.get_encoder(name,
+in_channels=..., depth=5, weights=None)``: the default ``resnet18`` is torchvision's ResNet-18
+without its pooling and fc layers (11.18 M parameters, the paper's trunk), to stride 32 (7×7×512
+at 224²); any other name in smp's registry (``resnet34``, ``mobilenet_v2``, ``tu-<timm model>``...)
+works too, and the fusion and decoder take their widths from the encoder's ``out_channels``.
+Nothing is downloaded: weights come only from a local file (``pretrained=``, see
+:func:`load_pretrained`).
+
+smp's encoders return ``[x, stride 2, 4, 8, 16, 32]``; :func:`stages` names the last four
+``c2``..``c5`` (stride 4, 8, 16, 32), the maps the fusion (c5) and the decoder's skips read.
 
 Depth enters as one channel. The model receives metres with 0 = invalid (the dataset's
 convention) and normalises inside, so every caller feeds the same thing:
@@ -18,14 +29,13 @@ import math
 from pathlib import Path
 
 import torch
-import torchvision
 from torch import nn
 
 from caml_seg.errors import DataError
 
-#: Output channels of each stage the encoder returns: stride 4, 8, 16, 32.
-STAGE_CHANNELS = {"c2": 64, "c3": 128, "c4": 256, "c5": 512}
-FEATURE_CHANNELS = STAGE_CHANNELS["c5"]
+DEFAULT_ENCODER = "resnet18"
+#: names of the stride-4, 8, 16 and 32 maps (the last four entries of an smp encoder's output)
+STAGE_NAMES = ("c2", "c3", "c4", "c5")
 
 
 def normalize_depth(depth_m: torch.Tensor, depth_max: float) -> torch.Tensor:
@@ -35,29 +45,40 @@ def normalize_depth(depth_m: torch.Tensor, depth_max: float) -> torch.Tensor:
     return torch.where(valid, torch.log1p(d) / math.log1p(depth_max), torch.zeros_like(d))
 
 
-class ResNet18Encoder(nn.Module):
-    """torchvision ResNet-18 without its pooling and fc layers; returns stride 4, 8, 16, 32 maps.
+def make_encoder(name: str = DEFAULT_ENCODER, in_channels: int = 3) -> nn.Module:
+    """An untrained smp encoder ``name`` (depth 5, stride 32) with ``in_channels`` input channels.
 
-    Parameter names equal torchvision's (``conv1.weight``, ``layer4.1.bn2.bias``...), so a
-    torchvision state dict loads directly (see :func:`load_pretrained`).
+    A first convolution smp replaces for another channel count (depth's one channel) is
+    re-initialised as torchvision initialises its ResNets (Kaiming normal, fan-out), as before
+    caml-seg used smp; the parameter names stay torchvision's for the ResNets
+    (``conv1.weight``, ``layer4.1.bn2.bias``...), so a torchvision state dict and the checkpoints
+    of earlier caml-seg versions load directly.
     """
+    from segmentation_models_pytorch.encoders import encoders as registry
+    from segmentation_models_pytorch.encoders import get_encoder
 
-    def __init__(self, in_channels: int = 3):
-        super().__init__()
-        net = torchvision.models.resnet18(weights=None)
-        if in_channels != 3:
-            net.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
-            nn.init.kaiming_normal_(net.conv1.weight, mode="fan_out", nonlinearity="relu")
-        self.in_channels = in_channels
-        self.conv1, self.bn1, self.relu, self.maxpool = net.conv1, net.bn1, net.relu, net.maxpool
-        self.layer1, self.layer2, self.layer3, self.layer4 = net.layer1, net.layer2, net.layer3, net.layer4
+    from caml_seg.errors import UsageError
 
-    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        c2 = self.layer1(self.maxpool(self.relu(self.bn1(self.conv1(x)))))
-        c3 = self.layer2(c2)
-        c4 = self.layer3(c3)
-        c5 = self.layer4(c4)
-        return {"c2": c2, "c3": c3, "c4": c4, "c5": c5}
+    if not isinstance(name, str) or not (name in registry or name.startswith("tu-")):
+        raise UsageError(f"unknown encoder {name!r}; known (segmentation-models-pytorch): "
+                         f"{', '.join(sorted(registry))}, or tu-<timm model>")
+    enc = get_encoder(name, in_channels=in_channels, depth=5, weights=None)
+    if in_channels != 3:
+        first = next((m for m in enc.modules() if isinstance(m, nn.Conv2d) and m.in_channels == in_channels), None)
+        if first is not None:
+            nn.init.kaiming_normal_(first.weight, mode="fan_out", nonlinearity="relu")
+    enc.in_channels = in_channels
+    return enc
+
+
+def stage_channels(encoder: nn.Module) -> dict[str, int]:
+    """``{"c2": ..., "c5": ...}``: the channels of the encoder's stride-4..32 maps."""
+    return dict(zip(STAGE_NAMES, list(encoder.out_channels)[-4:], strict=True))
+
+
+def stages(features: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+    """An smp encoder's output list → ``{"c2": stride 4, ..., "c5": stride 32}``."""
+    return dict(zip(STAGE_NAMES, features[-4:], strict=True))
 
 
 def read_torchvision_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
@@ -76,8 +97,10 @@ def read_torchvision_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     return obj
 
 
-def load_pretrained(encoder: ResNet18Encoder, state: dict[str, torch.Tensor], path: str | Path = "<state>") -> None:
-    """Load torchvision ResNet-18 weights into ``encoder``; a 1-channel conv1 gets the RGB mean."""
+def load_pretrained(encoder: nn.Module, state: dict[str, torch.Tensor], path: str | Path = "<state>") -> None:
+    """Load torchvision ResNet-18 weights into a ``resnet18`` ``encoder``; a 1-channel conv1 gets
+    the RGB mean (smp's own adaptation sums the channels; the mean keeps the activations' scale
+    for depth in [0, 1])."""
     own = encoder.state_dict()
     picked = {}
     for key, value in own.items():

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from caml_seg.models.decoder import FCNHead
-from caml_seg.models.encoders import FEATURE_CHANNELS, STAGE_CHANNELS, ResNet18Encoder, normalize_depth
+from caml_seg.models.encoders import DEFAULT_ENCODER, make_encoder, normalize_depth, stage_channels, stages
 from caml_seg.models.fusion import AgentFusion, CrossModalAttention
 
 EGO = "ground"
@@ -40,7 +40,7 @@ class CollaborativeSegmenter(nn.Module):
     """
 
     def __init__(self, inputs, num_classes: int, fusion_order: str = "agents_first", decoder: str = "fcn32s",
-                 heads: int = 8, depth_max: float = 20.0):
+                 heads: int = 8, depth_max: float = 20.0, encoder: str = DEFAULT_ENCODER):
         super().__init__()
         self.inputs = [(str(r), str(m)) for r, m in inputs]
         if (EGO, QUERY_MODALITY) not in self.inputs:
@@ -55,11 +55,16 @@ class CollaborativeSegmenter(nn.Module):
         for role in self.agents:
             if (role, QUERY_MODALITY) not in self.inputs:
                 raise ValueError(f"agent {role!r} has no {QUERY_MODALITY} input; got {self.inputs}")
-        c = FEATURE_CHANNELS
+        self.encoder_name = encoder
         self.encoders = nn.ModuleDict(
-            {_key(r, m): ResNet18Encoder(in_channels=3 if m == "rgb" else 1) for r, m in self.inputs}
+            {_key(r, m): make_encoder(encoder, in_channels=3 if m == "rgb" else 1) for r, m in self.inputs}
         )
+        #: channels of the stride-4..32 maps ("c2".."c5"), the same for every input's encoder
+        self.stage_channels = stage_channels(self.encoders[_key(EGO, QUERY_MODALITY)])
+        c = self.stage_channels["c5"]
         self.context_modalities = [m for m in self.modalities if m != QUERY_MODALITY]
+        if self.context_modalities and c % heads:
+            raise ValueError(f"encoder {encoder!r} gives {c} channels at stride 32, not divisible by heads={heads}")
         if fusion_order == "agents_first":
             # one agent fusion per modality (over the agents that have it), then one cross-attention
             self.agent_fusion = nn.ModuleDict({
@@ -74,7 +79,7 @@ class CollaborativeSegmenter(nn.Module):
                 for r in self.agents for m in self.context_modalities if (r, m) in self.inputs
             })
             self.agent_fusion = nn.ModuleDict({QUERY_MODALITY: AgentFusion(self.agents, c)} if len(self.agents) > 1 else {})
-        self.decoder = FCNHead(c, num_classes, kind=decoder, skip_channels=STAGE_CHANNELS)
+        self.decoder = FCNHead(c, num_classes, kind=decoder, skip_channels=self.stage_channels)
 
     # ----------------------------------------------------------------------------- encoding
 
@@ -107,9 +112,9 @@ class CollaborativeSegmenter(nn.Module):
                 x = normalize_depth(x, self.depth_max)
             enc = self.encoders[_key(r, m)]
             if n == b:
-                out = enc(x)
+                out = stages(enc(x))
             else:
-                part = enc(x[p])
+                part = stages(enc(x[p]))
                 out = {}
                 for k, v in part.items():
                     full = v.new_zeros((b, *v.shape[1:]))
@@ -118,14 +123,13 @@ class CollaborativeSegmenter(nn.Module):
             feats[(r, m)] = {k: out[k] for k in ("c5", *keep)}
         return feats, masks
 
-    @staticmethod
-    def _zeros(b, h, w, ref, keep):
+    def _zeros(self, b, h, w, ref, keep):
         # the shapes a ResNet produces for an (h, w) input: each stride-2 step rounds up
         sizes, hh, ww = {}, h, w
         for level in range(1, 6):
             hh, ww = (hh + 1) // 2, (ww + 1) // 2
             sizes[f"c{level}"] = (hh, ww)
-        return {k: ref.new_zeros((b, STAGE_CHANNELS[k], *sizes[k])) for k in ("c5", *keep)}
+        return {k: ref.new_zeros((b, self.stage_channels[k], *sizes[k])) for k in ("c5", *keep)}
 
     # ----------------------------------------------------------------------------- fusion
 
@@ -173,4 +177,4 @@ class CollaborativeSegmenter(nn.Module):
         s = size
         for _ in range(5):
             s = (s + 1) // 2
-        return FEATURE_CHANNELS, s, s
+        return self.stage_channels["c5"], s, s

@@ -1,0 +1,34 @@
+"""``encoder=tiny``, for tests only: an smp-compatible encoder of five 3×3 stride-2 conv stages
+(8, 8, 16, 16, 32 channels; 13 k parameters), registered in segmentation-models-pytorch's encoder
+registry when this module is imported (by conftest.py, and by run_caml_seg.py in the training
+processes tests start). Its maps have a ResNet's sizes (each stride-2 step rounds up), so it
+exercises every code path of the models at a fraction of ResNet-18's cost; tests that are about
+the full model (parameter counts, pretrained weights) keep resnet18.
+"""
+
+from __future__ import annotations
+
+from segmentation_models_pytorch.encoders import encoders as registry
+from segmentation_models_pytorch.encoders._base import EncoderMixin
+from torch import nn
+
+CHANNELS = [3, 8, 8, 16, 16, 32]
+
+
+class TinyEncoder(nn.Module, EncoderMixin):
+    def __init__(self, out_channels, depth=5, output_stride=32):
+        super().__init__()
+        self._out_channels, self._depth, self._in_channels, self._output_stride = list(out_channels), depth, 3, output_stride
+        self.stages = nn.ModuleList(
+            nn.Sequential(nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU())
+            for cin, cout in zip(out_channels[:depth], out_channels[1:depth + 1], strict=True))
+
+    def forward(self, x):
+        features = [x]
+        for stage in self.stages:
+            x = stage(x)
+            features.append(x)
+        return features
+
+
+registry.setdefault("tiny", {"encoder": TinyEncoder, "pretrained_settings": {}, "params": {"out_channels": CHANNELS}})
