@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import random
 import shutil
-import signal
 import sys
 import time
 from importlib import resources
@@ -410,30 +408,6 @@ def stream_seed(seed: int, stage: str, epoch: int, stream: str, rank: int = 0) -
     return int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0])
 
 
-def _test_kill(point: str) -> None:
-    """Test hook (tests/test_resume.py): SIGKILL this process when it reaches ``point`` and the
-    environment variable CAML_SEG_TEST_KILL names it. Points: ``<stage>:step:<n>`` (after the
-    n-th optimisation step of the stage in this process), ``<stage>:epoch:<e>:before-last``
-    (best checkpoint of epoch e written, last not yet) and ``<stage>:epoch:<e>:before-metrics``
-    (last checkpoint written, metrics line not yet)."""
-    if os.environ.get("CAML_SEG_TEST_KILL") == point:
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-def _test_dump(stage: Stage, epoch: int, matrix) -> None:
-    """Test hook (tests/test_ddp.py): with CAML_SEG_TEST_DUMP=DIR every process writes its weights
-    (and steps so far) and the validation confusion matrix (summed over the processes) of each epoch to
-    ``DIR/<stage>-<epoch>-rank<r>.pt``."""
-    folder = os.environ.get("CAML_SEG_TEST_DUMP")
-    if not folder:
-        return
-    import torch
-
-    torch.save({"state_dict": stage.model.state_dict(), "confusion": matrix.clone(), "steps": stage.steps,
-                "world_size": distributed.world_size()},
-               Path(folder) / f"{stage.name}-{epoch}-rank{distributed.rank()}.pt")
-
-
 def default_run_dir(variant: str) -> Path:
     return Path("runs") / f"{variant}-{time.strftime('%Y%m%d-%H%M%S')}"
 
@@ -489,6 +463,19 @@ def make_adam(params, cfg: dict):
 class Stage:
     """One stage (teacher or student): model, optimiser, schedule, data, checkpoints."""
 
+    #: Callbacks ``fn(stage, event, **info)``, called in every process at these points (tests
+    #: inject faults and read the state through them, see tests/run_caml_seg.py): ``"step"``
+    #: (``steps=n``: after the n-th optimisation step of the stage in this process),
+    #: ``"validated"`` (``epoch=e``, ``confusion``: the validation matrix summed over the
+    #: processes), ``"before-last"`` (``epoch=e``: the best checkpoint is written, the last not
+    #: yet) and ``"before-metrics"`` (``epoch=e``: the last checkpoint is written, the metrics
+    #: line not yet).
+    callbacks: list = []
+
+    def notify(self, event: str, **info) -> None:
+        for fn in Stage.callbacks:
+            fn(self, event, **info)
+
     def __init__(self, name, cfg, run_dir, train_ds, val_ds, classes, device, teacher=None):
         import torch
 
@@ -503,7 +490,7 @@ class Stage:
         custom = name == "student" and cfg["student_depth"]
         self.model = build_model(
             cfg["variant"], name, len(classes), decoder=cfg["decoder"], heads=cfg["heads"],
-            depth_max=cfg["depth_max"], pretrained=cfg["pretrained"],
+            depth_max=cfg["depth_max"], pretrained=cfg["pretrained"], encoder=cfg["encoder"],
             inputs=stage_inputs(cfg["variant"], name, student_depth=True) if custom else None,
         ).to(device)
         # mixed precision and memory format: caml_seg.precision decides for every command alike
@@ -614,7 +601,7 @@ class Stage:
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.steps += 1
-        _test_kill(f"{self.name}:step:{self.steps}")
+        self.notify("step", steps=self.steps)
         return float(loss.detach()), int(batch["label"].shape[0])
 
     def train_epoch(self, epoch: int) -> dict:
@@ -676,7 +663,7 @@ class Stage:
             line = {"stage": self.name, "epoch": epoch + 1, "lr": lr, **stats,
                     "val_miou": _num(miou), "val_aacc": _num(val["aacc"]), "val_macc": _num(val["macc"]),
                     "val_s": val_s, "checkpoint_s": None, "best": improved}
-            _test_dump(self, epoch + 1, cm.matrix)
+            self.notify("validated", epoch=epoch + 1, confusion=cm.matrix)
             if not distributed.is_main():
                 continue  # the others go on to the next epoch; its first step waits for rank 0
             if improved or (self.pending_best is None and not self.best_path.exists()):
@@ -689,10 +676,10 @@ class Stage:
                 if self.pending_best is not None:
                     save_checkpoint(self.pending_best, self.best_path)
                     self.pending_best = None
-                _test_kill(f"{self.name}:epoch:{epoch + 1}:before-last")
+                self.notify("before-last", epoch=epoch + 1)
                 save_checkpoint(self.checkpoint(epoch + 1, miou, full=True, metrics=dict(line)), self.last_path)
                 self.saved_at = time.monotonic()
-                _test_kill(f"{self.name}:epoch:{epoch + 1}:before-metrics")
+                self.notify("before-metrics", epoch=epoch + 1)
             line["checkpoint_s"] = time.perf_counter() - t0 - val_s
             _append_jsonl(metrics_path, line)
             if self.cfg["progress"]:

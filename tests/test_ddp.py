@@ -1,6 +1,6 @@
 """``torchrun --nproc_per_node 2 -m caml_seg train`` trains one model in two processes (gloo, CPU).
 
-The test hook CAML_SEG_TEST_DUMP (caml_seg.train._test_dump) makes every process write its weights
+tests/run_caml_seg.py --dump (a callback on caml_seg.train.Stage) makes every process write its weights
 and the all-reduced validation confusion matrix after each epoch. The two processes hold the same
 weights (parameters and BatchNorm buffers) as the checkpoint rank 0 wrote, each made half the
 steps of a single process, and the summed confusion matrix is, count for count, the one a single
@@ -14,6 +14,7 @@ import os
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -37,12 +38,12 @@ def ddp_run(tiny_dataset, tmp_path_factory):
     root = tmp_path_factory.mktemp("ddp")
     out, dump = root / "run", root / "dump"
     dump.mkdir()
-    env = dict(os.environ, OMP_NUM_THREADS="1", CAML_SEG_TEST_DUMP=str(dump))
-    env.pop("CAML_SEG_TEST_KILL", None)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
            "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
-           "-m", "caml_seg", "train", "--variant", "aml", "--data", str(tiny_dataset), "--out", str(out),
-           "epochs=1", "size=32", f"batch_size={BATCH}", "threads=1", "workers=0", "progress=false"]
+           str(Path(__file__).with_name("run_caml_seg.py")), "--dump", str(dump),
+           "train", "--variant", "aml", "--data", str(tiny_dataset), "--out", str(out),
+           "epochs=1", "size=32", f"batch_size={BATCH}", "threads=1", "workers=0", "progress=false", "encoder=tiny"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out, dump, proc.stdout

@@ -1,7 +1,7 @@
 """``caml-seg train --resume`` after ``kill -9`` ends exactly where the uninterrupted run ends.
 
-A run of ``python -m caml_seg train`` is killed (SIGKILL, by the test hook CAML_SEG_TEST_KILL,
-see caml_seg.train._test_kill) in the middle of teacher epoch 2, resumed and killed in the middle
+A run of ``caml-seg train`` is killed (SIGKILL, by tests/run_caml_seg.py --kill, a callback on
+caml_seg.train.Stage) in the middle of teacher epoch 2, resumed and killed in the middle
 of student epoch 2, resumed and killed between the best and the last checkpoint of an epoch,
 resumed and killed between the last checkpoint and its metrics line, and resumed to the end.
 On CPU with a fixed seed its checkpoints (every tensor: weights, buffers, optimiser state),
@@ -17,6 +17,7 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -26,22 +27,20 @@ import yaml
 TIMING = {"train_s", "val_s", "checkpoint_s", "frames_per_s"}
 CHECKPOINTS = ("teacher.pt", "teacher_last.pt", "student.pt", "student_last.pt")
 STEPS_PER_EPOCH = 4  # 16 training frames of the tiny world, batch 4
+RUN = Path(__file__).with_name("run_caml_seg.py")  # caml-seg with --kill (and encoder=tiny)
 
 
 def _args(data, out, *extra):
     # checkpoint_every=1: the resumable checkpoint after every epoch, so that every kill point is
     # reached (by default it is written every checkpoint_minutes and after a stage's last epoch)
     return ["train", "--variant", "aml", "--data", str(data), "--out", str(out), "epochs=3", "size=32",
-            "batch_size=4", "threads=1", "workers=0", "progress=false", "checkpoint_every=1", *extra]
+            "batch_size=4", "threads=1", "workers=0", "progress=false", "checkpoint_every=1", "encoder=tiny", *extra]
 
 
 def _run(args, kill=None):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    env.pop("CAML_SEG_TEST_KILL", None)
-    if kill:
-        env["CAML_SEG_TEST_KILL"] = kill
-    proc = subprocess.run([sys.executable, "-m", "caml_seg", *args], env=env, capture_output=True, text=True,
-                          timeout=900)
+    proc = subprocess.run([sys.executable, str(RUN), *(["--kill", kill] if kill else []), *args], env=env,
+                          capture_output=True, text=True, timeout=900)
     if kill:
         assert proc.returncode == -signal.SIGKILL, (kill, proc.returncode, proc.stderr[-3000:])
     else:
