@@ -75,7 +75,7 @@ def test_a_tiny_experiment_end_to_end(tmp_path, monkeypatch):
     out, report = tmp_path / "runs", tmp_path / "results.md"
     assert main(["experiment", "--worlds", "indoor", "--seeds", "0", "--frames", "6", "--sequences", "2",
                  "--test-sequences", "1", "--gen-size", "64", "--out", str(out), "--results", str(report), "--quiet",
-                 "epochs=1", "size=64", "batch_size=4", "progress=false"]) == 0
+                 "epochs=1", "size=64", "batch_size=4", "progress=false", "encoder=tiny"]) == 0
     res = json.loads((out / "results.json").read_text())
     world = res["worlds"]["indoor"]
     test_info = json.loads((tmp_path / "data" / "exp-indoor-f6x1-s64-seed1000" / "dataset.json").read_text())

@@ -57,7 +57,7 @@ def test_cache_never_exceeds_its_budget(tiny_dataset):
 def test_training_with_and_without_the_cache_gives_the_same_weights(tiny_dataset, tmp_path):
     """Same seed, same data: serving frames from memory changes nothing about training."""
     common = ["--variant", "fcn", "--data", str(tiny_dataset)]
-    tiny = ["epochs=1", "size=48", "batch_size=4", "progress=false"]
+    tiny = ["epochs=1", "size=48", "batch_size=4", "progress=false", "encoder=tiny"]
     assert main(["train", *common, "--out", str(tmp_path / "mem"), *tiny, "cache_gb=1", "workers=1"]) == 0
     assert main(["train", *common, "--out", str(tmp_path / "png"), *tiny, "cache_gb=0", "workers=0"]) == 0
     a = torch.load(tmp_path / "mem" / "student.pt", weights_only=True)["state_dict"]

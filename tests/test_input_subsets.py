@@ -79,7 +79,7 @@ def test_stage_inputs_with_student_depth():
 
 
 # 64²: at 32² the stride-32 map is 1×1, and BatchNorm cannot train on the one sample input dropout may leave an encoder
-TINY = ["epochs=1", "size=64", "batch_size=4", "progress=false"]
+TINY = ["epochs=1", "size=64", "batch_size=4", "progress=false", "encoder=tiny"]
 
 
 def test_matrix_rows_equal_plain_evaluation_with_those_inputs(tiny_dataset, tmp_path):
