@@ -418,7 +418,6 @@ ALLOWED_WRITES = {
     ("caml_seg/train.py", "_append_jsonl"): "metrics.jsonl is appended line by line",
     ("caml_seg/train.py", "_resume_metrics"): "metrics.jsonl rewritten on resume: a temporary file, then a rename",
     ("caml_seg/train.py", "_write_yaml_atomic"): "a temporary file, then a rename",
-    ("caml_seg/train.py", "_test_dump"): "a test hook",
     ("caml_seg/evaluate.py", "write_eval"): "a temporary file, then a rename",
     ("caml_seg/evaluate.py", "write_json_atomic"): "a temporary file, then a rename",
     ("caml_seg/experiment.py", "_savefig_atomic"): "into memory, then write_bytes_atomic",

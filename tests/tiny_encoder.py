@@ -1,5 +1,5 @@
 """``encoder=tiny``, for tests only: an smp-compatible encoder of five 3×3 stride-2 conv stages
-(8, 8, 16, 16, 32 channels; 13 k parameters), registered in segmentation-models-pytorch's encoder
+(8, 8, 16, 16, 32 channels; 9 k parameters), registered in segmentation-models-pytorch's encoder
 registry when this module is imported (by conftest.py, and by run_caml_seg.py in the training
 processes tests start). Its maps have a ResNet's sizes (each stride-2 step rounds up), so it
 exercises every code path of the models at a fraction of ResNet-18's cost; tests that are about
