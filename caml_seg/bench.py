@@ -38,6 +38,7 @@ from caml_seg import precision
 from caml_seg.comm import encode_feature_map
 from caml_seg.losses import cross_entropy, kd_loss
 from caml_seg.models import VARIANTS, build_model, count_params
+from caml_seg.models.encoders import stages
 
 BENCH_CLASSES = 12
 
@@ -246,7 +247,7 @@ def bench_variant(variant: str, size: int, device: torch.device, repeats: int, t
             if "aerial" in one[0]:
                 drone_ms = drone_share_ms(model, model.encoders["aerial_rgb"], one, device, repeats)
         if "aerial" in one[0]:
-            fmap = model.encoders["aerial_rgb"](one[0]["aerial"]["rgb"])["c5"][0]
+            fmap = stages(model.encoders["aerial_rgb"](one[0]["aerial"]["rgb"]))["c5"][0]
             package = len(encode_feature_map(fmap, "float32"))
             package16 = len(encode_feature_map(fmap, "float16"))
     return {

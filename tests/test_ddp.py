@@ -43,7 +43,9 @@ def ddp_run(tiny_dataset, tmp_path_factory):
            "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
            str(Path(__file__).with_name("run_caml_seg.py")), "--dump", str(dump),
            "train", "--variant", "aml", "--data", str(tiny_dataset), "--out", str(out),
-           "epochs=1", "size=32", f"batch_size={BATCH}", "threads=1", "workers=0", "progress=false", "encoder=tiny"]
+           "epochs=1", "size=32", f"batch_size={BATCH}", "threads=1", "workers=0", "progress=false", "encoder=tiny",
+           # fp32: the single-process confusion matrix below is counted in fp32, count for count
+           "amp=false"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out, dump, proc.stdout

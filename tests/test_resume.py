@@ -27,14 +27,14 @@ import yaml
 TIMING = {"train_s", "val_s", "checkpoint_s", "frames_per_s"}
 CHECKPOINTS = ("teacher.pt", "teacher_last.pt", "student.pt", "student_last.pt")
 STEPS_PER_EPOCH = 4  # 16 training frames of the tiny world, batch 4
-RUN = Path(__file__).with_name("run_caml_seg.py")  # caml-seg with --kill (and encoder=tiny)
+RUN = Path(__file__).with_name("run_caml_seg.py")  # caml-seg with --kill
 
 
 def _args(data, out, *extra):
     # checkpoint_every=1: the resumable checkpoint after every epoch, so that every kill point is
     # reached (by default it is written every checkpoint_minutes and after a stage's last epoch)
     return ["train", "--variant", "aml", "--data", str(data), "--out", str(out), "epochs=3", "size=32",
-            "batch_size=4", "threads=1", "workers=0", "progress=false", "checkpoint_every=1", "encoder=tiny", *extra]
+            "batch_size=4", "threads=1", "workers=0", "progress=false", "checkpoint_every=1", *extra]
 
 
 def _run(args, kill=None):

@@ -490,7 +490,9 @@ def test_predict_miou_over_the_frames_equals_caml_seg_eval(world):
     model, info = load_checkpoint(world / "fcn.pt")
     reader = DatasetReader(world / "ds")
     stats = stream(None, reader, reader.sequences, size=64, models=[NamedModel("fcn", model, info)], point_stride=0)
-    result = evaluate(world / "fcn.pt", world / "ds", workers=0, device="cpu", progress=False)[0]
+    # both in fp32: in bf16 the logits depend on the batch (predict streams single frames, eval
+    # batches of 16), and this test is about how the mIoU is accumulated, not about precision
+    result = evaluate(world / "fcn.pt", world / "ds", workers=0, device="cpu", progress=False, amp=False)[0]
     assert stats.labeled == len(SEQS) * FRAMES - 1
     assert stats.miou["fcn"] == pytest.approx(result["miou"], abs=1e-6)
 
