@@ -1,10 +1,12 @@
-"""What ``eval`` and ``predict`` share: checking a RUN_OR_CKPT argument, and the dataset a run trained on.
+"""What ``eval`` and ``predict`` share: checking a RUN_OR_CKPT argument, the dataset a run trained on,
+and the ``--amp/--no-amp`` option (with ``bench``).
 
 Not a command (``caml_seg.cli.COMMANDS`` does not list it); nothing heavy is imported here.
 """
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from caml_seg.errors import DataError, UsageError
@@ -67,3 +69,10 @@ def validation_sequences(path: str | Path) -> list[str] | None:
         return None
     val = split.get("val")
     return list(val) if isinstance(val, list) and all(isinstance(s, str) and "[" not in s for s in val) else None
+
+
+def add_amp_argument(p: argparse.ArgumentParser, what: str = "compute") -> None:
+    """``--amp`` (default) / ``--no-amp``, as the training config's ``amp`` (caml_seg.precision)."""
+    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True,
+                   help=f"{what} under bf16 autocast where the CPU or GPU computes bf16 natively, as training "
+                        "does (default); --no-amp: fp32")

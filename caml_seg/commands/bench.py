@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from caml_seg.commands._runs import add_amp_argument
+
 
 def register(sub) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -27,9 +29,7 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (cuda when available; default)")
     p.add_argument("--repeats", type=int, default=9, help="timed repetitions per latency figure (median)")
     p.add_argument("--train-batch", type=int, help="batch for the throughput figure (default: 8 on CPU, 32 on CUDA)")
-    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True,
-                   help="the main table in the precision training uses by default: bf16 autocast where the "
-                        "CPU or GPU has it (default); --no-amp: fp32")
+    add_amp_argument(p, "the main table")
     p.add_argument("--compare-precision", metavar="S[,S]", nargs="?", const="96,224",
                    help="also measure training frames/s and evaluation latency in fp32 against mixed precision "
                         "at these input sizes, back to back (default when given without sizes: 96,224)")

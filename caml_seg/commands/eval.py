@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from caml_seg.commands._runs import add_amp_argument
+
 HELP = "evaluate a run or checkpoint: per-class IoU table and eval.json"
 EPILOG = """\
 Without --data, the run is evaluated on the validation frames of the dataset it was trained on
@@ -51,9 +53,7 @@ def register(subparsers):
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="processes that read and decode the images (default: 1; 0 = in this process)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default: auto, cuda when there is one)")
-    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True,
-                   help="bf16 autocast where the CPU or GPU computes it natively, as in training "
-                        "(default; --no-amp: fp32)")
+    add_amp_argument(p, "evaluate")
     p.add_argument("--skip-bad", action="store_true",
                    help="skip frames with bad files (corrupt PNG, wrong size, labels outside the class table, ...) "
                         "and report them at the end, instead of stopping at the first")

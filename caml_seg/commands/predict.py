@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from caml_seg.commands._runs import add_amp_argument
 from caml_seg.viz.cli import add_frame_args, add_rerun_args
 
 HELP = "stream models' predictions, ground truth and errors to the Rerun viewer (and PNG strips)"
@@ -31,9 +32,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--data", metavar="DIR", help="dataset folder (default: the one the first run was trained on, its validation sequences)")
     p.add_argument("--size", type=int, metavar="S", help="input side in pixels (default: the models' training size)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default auto)")
-    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True,
-                   help="bf16 autocast where the CPU or GPU computes it natively, as in training "
-                        "(default; --no-amp: fp32)")
+    add_amp_argument(p, "predict")
     p.add_argument("--threads", type=int, metavar="N",
                    help="torch CPU threads (default: torch's choice); on a 2-core machine 1 leaves a core "
                         "to Rerun's writer (docs/viz.md)")

@@ -34,7 +34,7 @@ from caml_seg.data.format import IGNORE_INDEX, DatasetWriter, ImageFiles, encode
 from caml_seg.errors import DataError
 
 if TYPE_CHECKING:
-    from caml_seg.coped.importer import ImportOptions, ImportReport
+    from caml_seg.coped.options import ImportOptions, ImportReport
 
 #: frames per task handed to a worker process (fewer round trips; results still come in order).
 CHUNK = 4

@@ -17,11 +17,10 @@ bags (bags in start-time order), so dropped frames leave gaps and labels can nam
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -29,54 +28,12 @@ import numpy as np
 from caml_seg.coped.bags import BagInfo, Topics, check_topics, find_bags, group_sequences
 from caml_seg.coped.calibration import D435_SOURCE, d435_default, load_intrinsics
 from caml_seg.coped.frames import write_sequence
-from caml_seg.coped.geometry import DEFAULT_T_BODY_CAM
 from caml_seg.coped.labels import UNLABELED_CLASSES, find_class_map, label_folder, load_class_map
+from caml_seg.coped.options import DEFAULT_MAX_DT, ImportOptions, ImportReport  # noqa: F401 (re-exported)
 from caml_seg.coped.plan import FramePlan, SequenceSummary, attach_labels, plan_sequence
 from caml_seg.coped.scan import MAX_POSE_GAP_S, SequenceScan, scan_sequence
 from caml_seg.data.format import DatasetWriter
 from caml_seg.errors import DataError, UsageError
-
-DEFAULT_MAX_DT = 1.0 / 30.0
-
-
-# --------------------------------------------------------------------------- options and results
-
-
-@dataclass
-class ImportOptions:
-    bags: Path
-    out: Path
-    ground: str
-    aerial: str
-    labels: Path | None = None
-    classes: Path | None = None
-    max_dt: float = DEFAULT_MAX_DT
-    stride: int = 1
-    aerial_intrinsics: Path | None = None
-    aerial_clock_offset: float = 0.0
-    #: pose of the aerial robot's odometry frame in the ground robot's (= the world); None: unaligned.
-    T_world_aerial_odom: np.ndarray | None = None
-    T_body_cam_ground: np.ndarray = field(default_factory=lambda: DEFAULT_T_BODY_CAM.copy())
-    T_body_cam_aerial: np.ndarray = field(default_factory=lambda: DEFAULT_T_BODY_CAM.copy())
-    topics: dict[str, str] = field(default_factory=dict)  # overrides of Topics.coped()
-    name: str | None = None
-    workers: int = field(default_factory=lambda: min(4, os.cpu_count() or 1))
-    progress: bool = True
-
-
-@dataclass
-class ImportReport:
-    out: Path
-    sequences: list[SequenceSummary]
-    skipped_sequences: dict[str, str]
-    scan_s: float = 0.0
-    write_s: float = 0.0
-    timings: dict[str, float] = field(default_factory=dict)  # summed seconds per worker stage
-
-    @property
-    def frames(self) -> int:
-        return sum(s.written + s.already_done for s in self.sequences)
-
 
 # --------------------------------------------------------------------------- import
 

@@ -22,7 +22,7 @@ from caml_seg.data.pairing import pair_by_stamp
 from caml_seg.errors import DataError
 
 if TYPE_CHECKING:
-    from caml_seg.coped.importer import ImportOptions
+    from caml_seg.coped.options import ImportOptions
 
 
 @dataclass
