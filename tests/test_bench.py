@@ -11,7 +11,7 @@ def test_bench_json_contract_and_package_sizes(tmp_path, capsys):
     out = tmp_path / "bench.json"
     md = tmp_path / "bench.md"
     code = main(["bench", "--size", "64", "--variants", "fcn,caml", "--repeats", "1", "--train-batch", "1",
-                 "--device", "cpu", "--json", str(out), "--markdown", str(md), "--compare-precision", "64"])
+                 "--train-steps", "1", "--device", "cpu", "--json", str(out), "--markdown", str(md), "--compare-precision", "64"])
     assert code == 0
     result = json.loads(out.read_text())
     assert result["size"] == [64, 64] and result["device"].startswith("cpu")
@@ -44,6 +44,22 @@ def test_bench_json_contract_and_package_sizes(tmp_path, capsys):
 def test_bench_rejects_unknown_variant(capsys):
     assert main(["bench", "--variants", "fcn,segformer"]) == 2
     assert "segformer" in capsys.readouterr().err
+    assert main(["bench", "--train-steps", "0"]) == 2
+    assert "--train-steps" in capsys.readouterr().err
+
+
+def test_interleaved_timing_alternates_the_functions():
+    # the precision comparison times fp32 and mixed steps in alternation, so that a change of the
+    # machine's load hits both: after the warm-up round the calls go a, b, a, b, ...
+    import torch
+
+    from caml_seg.bench.models import interleaved_ms
+
+    calls = []
+    ms = interleaved_ms({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")},
+                        torch.device("cpu"), repeats=3, warmup=1)
+    assert calls == ["a", "b"] * 4
+    assert set(ms) == {"a", "b"} and all(v >= 0 for v in ms.values())
 
 
 def test_bench_train_run_times_two_real_runs(tiny_dataset, tmp_path, capsys):

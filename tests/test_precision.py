@@ -82,11 +82,17 @@ def test_bf16_forward_agrees_with_fp32_on_the_same_weights(tiny_dataset, tmp_pat
     stage, ds = _stage(tiny_dataset, tmp_path, amp=True, variant="caml")
     model = stage.model.eval()
     batch = collate([ds[i] for i in range(4)])
+    seen = []
+    hook = model.decoder.classifier.register_forward_hook(lambda _m, _i, out: seen.append(out.dtype))
     with torch.inference_mode():
         ref = model(batch["inputs"], batch["present"])
         with precision.autocast(CPU, torch.bfloat16):
             got = model(batch["inputs"], batch["present"])
-    assert got.dtype == torch.bfloat16
+    hook.remove()
+    # the network computes in bf16 (the classifier's output under autocast); the decoder hands the
+    # logits to the fp32 losses and metrics in fp32
+    assert seen == [torch.float32, torch.bfloat16]
+    assert got.dtype == torch.float32
     err = (got.float() - ref).abs().max() / ref.abs().max()
     assert err < 0.05  # bf16 keeps 8 mantissa bits (relative step 2^-8 ≈ 0.4 %) through ~20 layers
     agree = (got.float().argmax(1) == ref.argmax(1)).float().mean()

@@ -120,9 +120,9 @@ def _channels_last(tree, on: bool):
     return {r: {m: x.contiguous(memory_format=torch.channels_last) for m, x in d.items()} for r, d in tree.items()}
 
 
-def train_throughput(variant: str, size: int, batch: int, steps: int, device: torch.device,
-                     generator: torch.Generator, dtype=None) -> float:
-    """Frames/s of the deployed stage's optimisation step (distillation included where it applies),
+def train_step(variant: str, size: int, batch: int, device: torch.device, generator: torch.Generator,
+               dtype=None) -> Callable[[], None]:
+    """One optimisation step of the deployed stage (distillation included where it applies),
     computed as ``caml-seg train`` computes it in ``dtype`` (None: fp32): autocast forward passes,
     fp32 losses, channels_last where :func:`caml_seg.precision.use_channels_last` says so."""
     cl = precision.use_channels_last(device, True, dtype)
@@ -150,8 +150,32 @@ def train_throughput(variant: str, size: int, batch: int, steps: int, device: to
         loss.backward()
         opt.step()
 
-    ms = median_ms(step, device, repeats=steps, warmup=1)
+    return step
+
+
+def train_throughput(variant: str, size: int, batch: int, steps: int, device: torch.device,
+                     generator: torch.Generator, dtype=None) -> float:
+    """Frames/s of :func:`train_step` in ``dtype`` (median of ``steps`` steps after one warm-up)."""
+    ms = median_ms(train_step(variant, size, batch, device, generator, dtype), device, repeats=steps, warmup=1)
     return batch / (ms / 1000.0)
+
+
+def interleaved_ms(fns: dict[str, Callable[[], object]], device: torch.device, repeats: int,
+                   warmup: int = 1) -> dict[str, float]:
+    """Median ms of each of ``fns``, timed in alternation (a, b, a, b, ...), so that a change in the
+    machine's load during the measurement hits every one of them alike."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    _sync(device)
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            _sync(device)
+            times[k].append((time.perf_counter() - t0) * 1000.0)
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def eval_latency_ms(variant: str, size: int, batch: int, repeats: int, device: torch.device,
@@ -170,7 +194,8 @@ def eval_latency_ms(variant: str, size: int, batch: int, repeats: int, device: t
 def compare_precision(variants: Sequence[str], sizes: Sequence[int], device: torch.device, train_batch: int,
                       train_steps: int, repeats: int, progress: Callable[[str], None] | None = None) -> list[dict]:
     """Per variant and size: training frames/s and evaluation latency (1 frame) in fp32 and in the
-    autocast dtype, each pair measured back to back so that the machine's load hits both alike."""
+    autocast dtype. The two training steps are timed in alternation (fp32, mixed, fp32, ...) and the
+    two latencies back to back, so that the machine's load hits both precisions alike."""
     dtype = precision.autocast_dtype(device, True)
     rows = []
     for size in sizes:
@@ -178,8 +203,9 @@ def compare_precision(variants: Sequence[str], sizes: Sequence[int], device: tor
             if progress:
                 progress(f"{v} at {size}², fp32 vs {precision.describe(dtype)}")
             g = torch.Generator().manual_seed(0)
-            tp = {p: train_throughput(v, size, train_batch, train_steps, device, g, d)
-                  for p, d in (("fp32", None), ("amp", dtype))}
+            steps = {p: train_step(v, size, train_batch, device, g, d) for p, d in (("fp32", None), ("amp", dtype))}
+            tp = {p: train_batch / (ms / 1000.0) for p, ms in interleaved_ms(steps, device, train_steps).items()}
+            del steps
             lat = {p: eval_latency_ms(v, size, 1, repeats, device, g, d) for p, d in (("fp32", None), ("amp", dtype))}
             rows.append({"variant": v, "size": size, "amp_dtype": precision.describe(dtype), "train_batch": train_batch,
                          "train_frames_per_s_fp32": tp["fp32"], "train_frames_per_s_amp": tp["amp"],

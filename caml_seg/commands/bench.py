@@ -28,6 +28,9 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument("--variants", default="fcn,aml,caml,prefusion", help="comma-separated (default: all four)")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (cuda when available; default)")
     p.add_argument("--repeats", type=int, default=9, help="timed repetitions per latency figure (median)")
+    p.add_argument("--train-steps", type=int, default=5,
+                   help="timed training steps per throughput figure (median; with --compare-precision the fp32 "
+                        "and mixed-precision steps alternate)")
     p.add_argument("--train-batch", type=int, help="batch for the throughput figure (default: 8 on CPU, 32 on CUDA)")
     add_amp_argument(p, "the main table")
     p.add_argument("--compare-precision", metavar="S[,S]", nargs="?", const="96,224",
@@ -54,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise UsageError(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
-    if args.size < 32 or args.repeats < 1:
-        raise UsageError("--size must be at least 32 and --repeats at least 1")
+    if args.size < 32 or args.repeats < 1 or args.train_steps < 1:
+        raise UsageError("--size must be at least 32, --repeats and --train-steps at least 1")
     if args.device not in ("auto", "cpu") and not args.device.startswith("cuda"):
         raise UsageError(f"--device must be cpu, cuda or auto, got {args.device!r}")
 
@@ -73,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if any(x < 32 for x in sizes):
         raise UsageError(f"--compare-precision sizes must be at least 32, got {args.compare_precision}")
     result = run_bench(variants, size=args.size, device=args.device, repeats=args.repeats,
-                       train_batch=args.train_batch, progress=say, amp=args.amp, compare_sizes=sizes)
+                       train_batch=args.train_batch, train_steps=args.train_steps, progress=say, amp=args.amp, compare_sizes=sizes)
     table = markdown_table(result)
     print(table)
     from caml_seg.data.format import write_bytes_atomic

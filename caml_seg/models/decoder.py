@@ -43,4 +43,8 @@ class FCNHead(nn.Module):
             feat = skips[k]
             logits = F.interpolate(logits, size=feat.shape[-2:], mode="bilinear", align_corners=False)
             logits = logits + self.score[k](feat)
+        # the logits leave the model in fp32 and NCHW, as the losses and metrics read them; under
+        # autocast and channels_last, converting this coarse map costs less than converting the
+        # full-resolution one (FCN's bf16 training step at 224²: -6 %, docs/benchmarks.md)
+        logits = logits.float().contiguous()
         return F.interpolate(logits, size=out_size, mode="bilinear", align_corners=False)
