@@ -92,6 +92,7 @@ class DistillConfig:
     input_dropout: float = MISSING
     aux_weight: float = MISSING
     aux_student: bool = MISSING
+    feat_kd_weight: float = MISSING
 
 
 @dataclass
@@ -355,6 +356,8 @@ def validate_config(cfg: TrainConfig) -> TrainConfig:
         raise UsageError(f"alpha must be in [0, 1] (got {k.alpha})")
     if not k.aux_weight >= 0:
         raise UsageError(f"aux_weight must be ≥ 0 (got {k.aux_weight})")
+    if not k.feat_kd_weight >= 0:
+        raise UsageError(f"feat_kd_weight must be ≥ 0 (got {k.feat_kd_weight})")
     if not k.temperature > 0:
         raise UsageError(f"temperature must be positive (got {k.temperature})")
     if not 0.0 <= k.agent_dropout < 1.0:

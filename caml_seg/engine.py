@@ -18,6 +18,7 @@ from caml_seg import distributed, precision
 from caml_seg.config import TrainConfig, stage_epochs
 from caml_seg.data.augment import augment, drop_agents
 from caml_seg.data.loaders import cache_into_memory, make_loader, to_device
+from caml_seg.errors import UsageError
 from caml_seg.input_subsets import drop_inputs
 from caml_seg.seeding import seed_everything, stream_seed
 
@@ -33,6 +34,14 @@ def stage_needs(variant: str, stage: str, student_depth: bool = False) -> tuple[
     roles = tuple(dict.fromkeys(r for r, _ in inputs))
     mods = tuple(dict.fromkeys(m for _, m in inputs))
     return roles, mods
+
+
+def stage_has_hint(cfg: TrainConfig, stage: str) -> bool:
+    """Whether ``stage`` trains with feature-level distillation (``feat_kd_weight``): the student
+    of a variant with a teacher."""
+    from caml_seg.models import VARIANTS
+
+    return stage == "student" and cfg.distill.feat_kd_weight > 0 and VARIANTS[cfg.model.variant]["teacher"] is not None
 
 
 def stage_has_aux(cfg: TrainConfig, stage: str) -> bool:
@@ -103,8 +112,14 @@ class Stage:
             depth_max=cfg.model.depth_max, pretrained=cfg.model.pretrained, encoder=cfg.model.encoder,
             inputs=stage_inputs(cfg.model.variant, name, student_depth=True) if custom else None,
             pretrained_depth=cfg.model.pretrained_depth, aux_heads=stage_has_aux(cfg, name),
+            feature_hint=stage_has_hint(cfg, name),
         ).to(device)
         self.aux_weight = float(cfg.distill.aux_weight) if self.model.aux_roles else 0.0
+        self.feat_kd_weight = float(cfg.distill.feat_kd_weight) if self.model.hint is not None else 0.0
+        if self.feat_kd_weight > 0 and teacher is not None and teacher.stage_channels["c5"] != self.model.stage_channels["c5"]:
+            raise UsageError(f"feat_kd_weight needs a teacher whose stride-32 map has the student's "
+                             f"{self.model.stage_channels['c5']} channels; the teacher's has "
+                             f"{teacher.stage_channels['c5']} (encoder {teacher.encoder_name!r})")
         # mixed precision and memory format: caml_seg.precision decides for every command alike
         self.amp_dtype = precision.autocast_dtype(device, cfg.machine.amp)
         self.channels_last = precision.use_channels_last(device, cfg.machine.channels_last, self.amp_dtype)
@@ -184,28 +199,31 @@ class Stage:
     def loss(self, batch) -> tuple:
         import torch
 
-        from caml_seg.losses import IGNORE_INDEX, cross_entropy, kd_loss
+        from caml_seg.losses import IGNORE_INDEX, cross_entropy, feature_kd_loss, kd_loss
 
         present = drop_agents(batch["present"], self.cfg.distill.agent_dropout, self.dropout_gen)
         if self.name == "student":
             present = drop_inputs(present, self.model.inputs, self.cfg.distill.input_dropout, self.dropout_gen)
         # the networks run under autocast; the losses (log-softmax, the KD's KL at temperature T)
         # are computed in fp32 from fp32 logits
-        aux = {}
+        aux, feat = {}, self.feat_kd_weight > 0 and self.teacher is not None
         with precision.autocast(self.device, self.amp_dtype):
+            out = self.net(batch["inputs"], present, with_aux=self.aux_weight > 0, with_features=feat)
+            logits, rest = (out, ()) if torch.is_tensor(out) else (out[0], out[1:])
             if self.aux_weight > 0:
-                logits, aux = self.net(batch["inputs"], present, with_aux=True)
-            else:
-                logits = self.net(batch["inputs"], present)
+                aux, rest = rest[0], rest[1:]
             if self.teacher is not None:
                 with torch.no_grad():
-                    t_logits = self.teacher(batch["inputs"], batch["present"])
+                    t_out = self.teacher(batch["inputs"], batch["present"], with_features=feat)
+                t_logits = t_out[0] if feat else t_out
         if self.teacher is None:
             loss = cross_entropy(logits.float(), batch["label"], weight=self.class_weight)
         else:
             loss = kd_loss(logits.float(), t_logits.float(), batch["label"], temperature=self.cfg.distill.temperature,
                            alpha=self.cfg.distill.alpha, weight=self.class_weight,
                            weight_kd=bool(self.cfg.distill.kd_class_weights))
+        if feat:
+            loss = loss + self.feat_kd_weight * feature_kd_loss(rest[0], t_out[1])
         for role, own in aux.items():
             # each robot's own view against its own labels; nothing where that robot is absent
             target = batch["aux_label"][role]

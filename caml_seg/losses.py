@@ -60,3 +60,13 @@ def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, target: 
         kl = (kl * valid).sum() / n
     return (1.0 - alpha) * ce + alpha * temperature**2 * kl
 
+
+def feature_kd_loss(student_features: torch.Tensor, teacher_features: torch.Tensor) -> torch.Tensor:
+    """Feature-level distillation ("hint" / modality hallucination): the mean square difference
+    between the student's (adapted) feature map and the teacher's, over the mean square of the
+    teacher's map, so that the term does not depend on the features' scale (0: equal maps; 1: the
+    student's map is all zeros). The teacher is not differentiated; both maps (B, C, h, w)."""
+    t = teacher_features.detach().float()
+    s = student_features.float()
+    return (s - t).pow(2).mean() / t.pow(2).mean().clamp(min=torch.finfo(torch.float32).tiny)
+

@@ -57,6 +57,9 @@ distill:                   # the losses beyond the teacher's cross-entropy: dist
                            # trained with cross-entropy on that robot's own labels, added to the teacher's loss with
                            # this weight (datasets without drone labels, e.g. CoPeD, contribute nothing)
   aux_student: false       # ... and to the student's loss too
+  feat_kd_weight: 0.0      # > 0: feature-level distillation in the student stage: a 1×1 adapter from the student's
+                           # fused stride-32 map is pulled towards the teacher's (MSE over the teacher map's mean
+                           # square), added with this weight ("modality hallucination"; not in the paper)
 
 machine:                   # where and how it runs
   device: auto             # auto | cpu | cuda | cuda:N

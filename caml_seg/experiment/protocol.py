@@ -20,6 +20,9 @@ paper starts from ImageNet.
 ``caml_aux``       extra ``aux``: CAML with an auxiliary segmentation head on the drone's own
                    trunk, trained on the drone's labels (``aux_weight``)
 ``caml_scratch``   extra ``scratch``: CAML with every trunk from scratch (no stand-in)
+``caml_featkd``    extra ``featkd``: CAML's student (from CAML's teacher) with feature-level
+                   distillation too (``feat_kd_weight=1``): its fused stride-32 map, through a
+                   1×1 adapter, pulled towards the teacher's (not in the paper)
 =================  ==========================================================================
 
 Every row is evaluated on the validation worlds and the held-out test worlds. Controls: the
@@ -71,6 +74,7 @@ RUNS = {
     "rgb2": Run("caml", ("alpha=0.0",), teacher_from="caml"),
     "caml_aux": Run("caml", ("aux_weight=0.5",), extra="aux"),
     "caml_scratch": Run("caml", pretrained=False, extra="scratch"),
+    "caml_featkd": Run("caml", ("feat_kd_weight=1.0",), teacher_from="caml", extra="featkd"),
 }
 EXTRAS = sorted({r.extra for r in RUNS.values() if r.extra})
 
@@ -104,6 +108,9 @@ ROWS = [
     Row("caml_scratch", "CAML, trunks from scratch", "caml_scratch"),
     Row("caml_scratch_teacher", "CAML from scratch, teacher", "caml_scratch", "teacher.pt"),
     Row("caml_scratch_control", "CAML from scratch, drone from another frame", "caml_scratch", agents="control"),
+    Row("caml_featkd", "CAML + feature-level KD", "caml_featkd"),
+    Row("caml_featkd_ground", "CAML + feature KD, ground robot alone", "caml_featkd", agents=["ground"]),
+    Row("caml_featkd_control", "CAML + feature KD, drone from another frame", "caml_featkd", agents="control"),
 ]
 ROW = {r.id: r for r in ROWS}
 #: (teacher row, its student's CE-only twin row): the teacher − twin gap checked before the report

@@ -8,7 +8,8 @@ from caml_seg.models.variants import STAGES, VARIANTS
 
 def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "fcn32s", heads: int = 8,
                 depth_max: float = 20.0, pretrained=None, inputs=None,
-                encoder: str = "resnet18", pretrained_depth=None, aux_heads: bool = False) -> CollaborativeSegmenter:
+                encoder: str = "resnet18", pretrained_depth=None, aux_heads: bool = False,
+                feature_hint: bool = False) -> CollaborativeSegmenter:
     """The ``stage`` ("teacher" | "student") model of ``variant`` ("fcn" | "aml" | "caml" | "prefusion").
 
     ``decoder`` is "fcn32s" (the paper's) or "fcn16s"/"fcn8s"/"fcn4s" (with skips from the ego
@@ -22,7 +23,8 @@ def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "f
     ``resnet34``, ``mobilenet_v2``...; see :mod:`caml_seg.models.encoders`), recorded in
     ``build_args`` (checkpoints without it are ``resnet18``);
     ``aux_heads`` adds a segmentation head on each non-ego robot's RGB trunk
-    (:meth:`CollaborativeSegmenter.aux_logits`, trained with that robot's own labels).
+    (``forward(..., with_aux=True)``, trained with that robot's own labels);
+    ``feature_hint`` adds the 1×1 adapter of feature-level distillation (``feat_kd_weight``).
     """
     from caml_seg.errors import UsageError
 
@@ -39,7 +41,8 @@ def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "f
     custom = inputs is not None
     inputs = [tuple(x) for x in inputs] if custom else spec[stage]
     model = CollaborativeSegmenter(inputs, num_classes, fusion_order=spec["fusion_order"], decoder=decoder,
-                                   heads=heads, depth_max=depth_max, encoder=encoder, aux_heads=aux_heads)
+                                   heads=heads, depth_max=depth_max, encoder=encoder, aux_heads=aux_heads,
+                                   feature_hint=feature_hint)
     model.variant, model.stage = variant, stage
     model.build_args = {"variant": variant, "stage": stage, "num_classes": int(num_classes), "decoder": decoder,
                         "heads": int(heads), "depth_max": float(depth_max), "encoder": str(encoder)}
@@ -47,6 +50,8 @@ def build_model(variant: str, stage: str, num_classes: int, *, decoder: str = "f
         model.build_args["inputs"] = [list(x) for x in inputs]
     if aux_heads:
         model.build_args["aux_heads"] = True
+    if feature_hint:
+        model.build_args["feature_hint"] = True
     if pretrained or pretrained_depth:
         from caml_seg.models.encoders import load_pretrained, read_torchvision_state_dict
 

@@ -40,7 +40,8 @@ class CollaborativeSegmenter(nn.Module):
     """
 
     def __init__(self, inputs, num_classes: int, fusion_order: str = "agents_first", decoder: str = "fcn32s",
-                 heads: int = 8, depth_max: float = 20.0, encoder: str = DEFAULT_ENCODER, aux_heads: bool = False):
+                 heads: int = 8, depth_max: float = 20.0, encoder: str = DEFAULT_ENCODER, aux_heads: bool = False,
+                 feature_hint: bool = False):
         super().__init__()
         self.inputs = [(str(r), str(m)) for r, m in inputs]
         if (EGO, QUERY_MODALITY) not in self.inputs:
@@ -87,6 +88,9 @@ class CollaborativeSegmenter(nn.Module):
             r: FCNHead(c, num_classes, kind=decoder, skip_channels=self.stage_channels, dropout=0.0)
             for r in self.aux_roles
         })
+        #: feature_hint: a 1×1 adapter from this model's fused stride-32 map to its teacher's, for the
+        #: feature-level distillation term (``feat_kd_weight``); used only in training
+        self.hint = nn.Conv2d(c, c, kernel_size=1) if feature_hint else None
 
     # ----------------------------------------------------------------------------- encoding
 
@@ -171,20 +175,30 @@ class CollaborativeSegmenter(nn.Module):
         x, _ = self._fuse_agents(QUERY_MODALITY, per_agent, agent_masks)
         return x
 
-    def forward(self, inputs: dict, present: dict | None = None, with_aux: bool = False):
-        """Logits of the ego view; with ``with_aux`` also ``{role: logits of that robot's own view}``
-        from the auxiliary heads on the non-ego robots' RGB trunks (empty without ``aux_heads``)."""
+    def forward(self, inputs: dict, present: dict | None = None, with_aux: bool = False,
+                with_features: bool = False):
+        """Logits of the ego view. ``with_aux`` adds ``{role: logits of that robot's own view}`` from
+        the auxiliary heads on the non-ego robots' RGB trunks (empty without ``aux_heads``);
+        ``with_features`` adds the fused stride-32 map the decoder reads (through the ``hint``
+        adapter when the model has one). Returns ``logits``, or the tuple ``(logits, aux)``,
+        ``(logits, features)`` or ``(logits, aux, features)``."""
         ref = self._reference(inputs)
         feats, masks = self._encode(inputs, present, ref)
         x = self.fuse({k: v["c5"] for k, v in feats.items()}, masks)
         ego = feats[(EGO, QUERY_MODALITY)]
         logits = self.decoder(x, out_size=tuple(ref.shape[-2:]), skips=ego)
-        if not with_aux:
+        if not (with_aux or with_features):
             return logits
+        extra = (self._aux(inputs, feats, ref),) if with_aux else ()
+        if with_features:
+            extra += (x if self.hint is None else self.hint(x),)
+        return (logits, *extra)
+
+    def _aux(self, inputs, feats, ref) -> dict:
         aux = {}
         for r in self.aux_roles:
             own = feats[(r, QUERY_MODALITY)]
             size = tuple(inputs[r][QUERY_MODALITY].shape[-2:]) if r in inputs else tuple(ref.shape[-2:])
             aux[r] = self.aux[r](own["c5"], out_size=size, skips=own)
-        return logits, aux
+        return aux
 
