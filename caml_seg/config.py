@@ -49,6 +49,7 @@ class DataConfig:
     train_sequences: Optional[list[str]] = MISSING  # noqa: UP045
     val_sequences: Optional[list[str]] = MISSING  # noqa: UP045
     skip_bad: bool = MISSING
+    register_aerial: str = MISSING
 
 
 @dataclass
@@ -308,6 +309,21 @@ def recorded_setting(obj: dict, key: str):
     return sub.get(name) if isinstance(sub, dict) else None
 
 
+def run_setting(checkpoint: str | Path, key: str, default=None):
+    """Setting ``key`` (flat name) that the run folder holding ``checkpoint`` (a run folder or a
+    .pt file in one) records in its config.yaml; ``default`` when there is none, or the run's
+    caml-seg did not have the key yet. What evaluation and prediction read the data settings a
+    model was trained with from (``register_aerial``)."""
+    p = Path(checkpoint)
+    path = (p if p.is_dir() else p.parent) / "config.yaml"
+    try:
+        obj = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError):
+        return default
+    value = recorded_setting(obj, key) if isinstance(obj, dict) else None
+    return default if value is None else value
+
+
 def resolve_config(preset: str = "default", config_file=None, options: dict | None = None,
                    overrides: list[str] | None = None) -> TrainConfig:
     """The layered configuration (module docstring); ``options`` are the CLI's named flags (flat names)."""
@@ -326,6 +342,7 @@ def resolve_config(preset: str = "default", config_file=None, options: dict | No
 def validate_config(cfg: TrainConfig) -> TrainConfig:
     """The checks beyond types: choices from the registries, ranges, combinations."""
     from caml_seg.data.loaders import CLASS_WEIGHTS
+    from caml_seg.data.register import REGISTER_MODES
     from caml_seg.models.variants import DECODERS, VARIANTS
 
     d, m, o, k, mach = cfg.data, cfg.model, cfg.optim, cfg.distill, cfg.machine
@@ -365,6 +382,8 @@ def validate_config(cfg: TrainConfig) -> TrainConfig:
         raise UsageError(f"input_dropout must be in [0, 1) (got {k.input_dropout})")
     if not 0.0 < d.val_fraction < 1.0:
         raise UsageError(f"val_fraction must be in (0, 1) (got {d.val_fraction})")
+    if d.register_aerial not in REGISTER_MODES:
+        raise UsageError(f"register_aerial must be one of {', '.join(REGISTER_MODES)} (got {d.register_aerial!r})")
     if m.variant == "fcn" and k.teacher:
         raise UsageError("variant fcn has no teacher: drop --teacher")
     return cfg

@@ -76,6 +76,10 @@ def write_eval(path: str | Path, result: dict, info: dict, agents: list[str], mo
     return obj
 
 
+def _registered(ds) -> str:
+    return "" if ds.register_aerial == "none" else f", the drone's view registered ({ds.register_aerial})"
+
+
 def _split_list(value: str | None) -> list[str] | None:
     if value is None:
         return None
@@ -90,6 +94,7 @@ def _load_for_eval(checkpoint, data, split: str, device: str, amp: bool = True):
     precision to evaluate in: ``(dtype, channels_last)`` (see :mod:`caml_seg.precision`)."""
     import yaml
 
+    from caml_seg.config import run_setting
     from caml_seg.data.format import DatasetReader
     from caml_seg.device import select_device
     from caml_seg.models import load_checkpoint
@@ -97,6 +102,8 @@ def _load_for_eval(checkpoint, data, split: str, device: str, amp: bool = True):
 
     dev = select_device(device)
     model, info = load_checkpoint(checkpoint, dev)
+    # the data settings a model was trained with, from its run's config.yaml (not in the checkpoint)
+    info["register_aerial"] = run_setting(info["path"], "register_aerial", "none")
     reader = DatasetReader(data)
     check_classes(info, reader.info.classes, reader.root)
     sequences = None
@@ -118,7 +125,7 @@ def _load_for_eval(checkpoint, data, split: str, device: str, amp: bool = True):
 
 def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all", size: int | None = None,
              batch_size: int = 16, workers: int = 1, device: str = "auto", progress: bool = True,
-             skip_bad: bool = False, amp: bool = True):
+             skip_bad: bool = False, amp: bool = True, register_aerial: str | None = None):
     """Evaluate a run folder or checkpoint on ``data``; returns ``(result, info, agents, modalities,
     dataset)``.
 
@@ -127,7 +134,9 @@ def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all",
     frames of the dataset, or the ``train``/``val`` sequences recorded in the run's config.yaml.
     ``skip_bad``: frames with bad files are skipped and counted in ``dataset.skips`` instead of
     stopping the evaluation with a DataError. ``amp``: as the training config's (bf16 autocast on
-    a CPU or GPU that has it; False: fp32).
+    a CPU or GPU that has it; False: fp32). ``register_aerial``: how the drone's view is registered
+    (:mod:`caml_seg.data.register`); None (default): as the model was trained, from its run's
+    config.yaml (``none`` without one).
     """
     from caml_seg.data.format import MODALITIES
     from caml_seg.data.loaders import make_loader
@@ -150,7 +159,8 @@ def evaluate(checkpoint, data, agents=None, modalities=None, split: str = "all",
         if m not in model_mods:
             raise UsageError(f"the {info['variant']} {info['stage']} does not use {m} (it uses {', '.join(model_mods)})")
     ds = SegmentationDataset(data, sequences=sequences, size=size or info["size"], roles=roles, modalities=mods,
-                             skips=SkipLog() if skip_bad else None)
+                             skips=SkipLog() if skip_bad else None,
+                             register_aerial=register_aerial or info["register_aerial"])
     if len(ds) == 0:
         raise UsageError(f"{reader.root} has no labelled frames to evaluate on")
     result = evaluate_model(model, make_loader(ds, batch_size, shuffle=False, device=dev, workers=workers), info["num_classes"], dev,
@@ -176,9 +186,11 @@ def run_cli(args) -> int:
              "frames": frames}
     if skips is not None:
         extra["skipped"] = [{"file": path, "reason": why} for path, why in skips.frames.values()]
+    if ds.register_aerial != "none":
+        extra["register_aerial"] = ds.register_aerial
     write_eval(target, result, info, roles, mods, extra=extra)
     print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {frames} frames, "
-          f"agents {','.join(roles)}, modalities {','.join(mods)}:")
+          f"agents {','.join(roles)}, modalities {','.join(mods)}{_registered(ds)}:")
     world = world_class_ids(ds.reader.info.meta, len(info["classes"]))
     print(format_table(result, [c["name"] for c in info["classes"]], world))
     if skips is not None:
@@ -190,7 +202,7 @@ def run_cli(args) -> int:
 def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = None, batch_size: int = 16,
                     device: str = "auto", progress: bool = True, skip_bad: bool = False,
                     control: bool = False, subsets: list | None = None,
-                    amp: bool = True) -> tuple[list[dict], dict, object]:
+                    amp: bool = True, register_aerial: str | None = None) -> tuple[list[dict], dict, object]:
     """Evaluate a model under every input subset it supports (:mod:`caml_seg.input_subsets`).
 
     The frames are decoded once (into a :class:`~caml_seg.data.torch_dataset.FrameCache`) and
@@ -200,7 +212,9 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
     same frames). ``control``: a second row, full inputs but the aerial robot's from another frame
     (:class:`~caml_seg.data.torch_dataset.AgentFromOtherFrame`), tells whether the model uses
     what the drone sees. ``subsets``: evaluate only these input subsets (default: every supported
-    one; ``[]`` with ``control`` gives the control row alone).
+    one; ``[]`` with ``control`` gives the control row alone). ``register_aerial`` as in
+    :func:`evaluate`; with registration the control's drone view is the other frame's, registered
+    with that frame's poses (still the drone's view of another scene).
     """
     from caml_seg.data.loaders import cache_into_memory, make_loader
     from caml_seg.data.torch_dataset import AgentFromOtherFrame, FrameCache, SegmentationDataset, SkipLog
@@ -210,7 +224,8 @@ def evaluate_matrix(checkpoint, data, split: str = "all", size: int | None = Non
     roles = list(dict.fromkeys(r for r, _ in info["inputs"]))
     mods = list(dict.fromkeys(m for _, m in info["inputs"]))
     ds = SegmentationDataset(data, sequences=sequences, size=size or info["size"], roles=roles, modalities=mods,
-                             cache=FrameCache(8 * 2**30), skips=SkipLog() if skip_bad else None)
+                             cache=FrameCache(8 * 2**30), skips=SkipLog() if skip_bad else None,
+                             register_aerial=register_aerial or info["register_aerial"])
     if len(ds) == 0:
         raise UsageError(f"{ds.root} has no labelled frames to evaluate on")
     cache_into_memory(ds.cache, (ds,))
@@ -279,9 +294,10 @@ def run_matrix_cli(args) -> int:
     write_json_atomic(target, json_safe({"classes": names, "variant": info["variant"], "stage": info["stage"],
                                "checkpoint": info["path"], "data": str(ds.root), "split": args.split,
                                "sequences": ds.sequences, "frames": frames, "rows": rows,
+                               **({} if ds.register_aerial == "none" else {"register_aerial": ds.register_aerial}),
                                **({} if skips is None else {"skipped": [{"file": f, "reason": why}
                                                                         for f, why in skips.frames.values()]})}))
-    print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {frames} frames, "
+    print(f"{info['variant']} {info['stage']} ({info['path']}) on {ds.root}, {frames} frames{_registered(ds)}, "
           f"under every input subset it supports (IoU in %):")
     print(format_matrix(rows, names, world_class_ids(ds.reader.info.meta, len(names))))
     if skips is not None:

@@ -126,7 +126,7 @@ def _train(cfg: TrainConfig, resume: bool, device) -> Path:
     for st in stages:
         roles, mods = stage_needs(cfg.model.variant, st, cfg.model.student_depth)
         common = dict(size=cfg.data.size, roles=roles, modalities=mods, clean=cfg.data.clean, cache=cache, skips=skips,
-                      aux_labels=stage_has_aux(cfg, st))
+                      aux_labels=stage_has_aux(cfg, st), register_aerial=cfg.data.register_aerial)
         train_ds = SegmentationDataset(data, sequences=split["train"], **common)
         val_ds = SegmentationDataset(data, sequences=split["val"], **common)
         if len(train_ds) == 0 or len(val_ds) == 0:
@@ -161,7 +161,7 @@ def _train(cfg: TrainConfig, resume: bool, device) -> Path:
     roles = tuple(dict.fromkeys(r for r, _ in minfo["inputs"]))
     mods = tuple(dict.fromkeys(m for _, m in minfo["inputs"]))
     val_ds = SegmentationDataset(data, sequences=split["val"], size=cfg.data.size, roles=roles, modalities=mods,
-                                 clean=cfg.data.clean, cache=cache, skips=skips)
+                                 clean=cfg.data.clean, cache=cache, skips=skips, register_aerial=cfg.data.register_aerial)
     cache_datasets(cache, (val_ds,), cfg)
     dtype = precision.autocast_dtype(device, cfg.machine.amp)
     channels_last = precision.use_channels_last(device, cfg.machine.channels_last, dtype)
@@ -173,7 +173,8 @@ def _train(cfg: TrainConfig, resume: bool, device) -> Path:
     if not main:
         return run_dir
     write_eval(run_dir / "eval.json", result, minfo, agents=list(roles), modalities=list(mods),
-               extra={"data": str(data), "split": "val", "sequences": split["val"], "checkpoint": minfo["path"]})
+               extra={"data": str(data), "split": "val", "sequences": split["val"], "checkpoint": minfo["path"],
+                      **({} if val_ds.register_aerial == "none" else {"register_aerial": val_ds.register_aerial})})
     print(f"\n{cfg.model.variant} student on the validation split ({', '.join(split['val'])}), "
           f"inputs {', '.join(f'{r}/{m}' for r, m in minfo['inputs'])}:")
     print(format_table(result, [c["name"] for c in minfo["classes"]], world_class_ids(info.meta, info.num_classes)))

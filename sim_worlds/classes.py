@@ -40,6 +40,13 @@ WORLD_CLASSES: dict[str, list[int]] = {
 #: the registry of worlds (each built by its module, sim_worlds.indoor / sim_worlds.outdoor)
 WORLDS = tuple(WORLD_CLASSES)
 
+#: World z (m) of each world's ground plane, for registering the drone's view into the ground
+#: camera through it (caml_seg.data.register, register_aerial=ground_plane). Indoor: the top of the
+#: floor box (indoor.py; backprojected floor pixels of both robots: median z 0.000 m). Outdoor: the
+#: asphalt's top (outdoor.py: road 0.04, driveways 0.05, paths 0.06, sidewalks 0.08, the terrain's
+#: flat square 0, hills beyond |x|, |y| > 20 m), 4 cm from the terrain and from the sidewalks.
+GROUND_PLANE_Z: dict[str, float] = {"indoor": 0.0, "outdoor": 0.04}
+
 #: What background pixels (MuJoCo segmentation id -1) are labelled as in each world.
 BACKGROUND_CLASS: dict[str, int] = {"indoor": 255, "outdoor": CLASS_ID["sky"]}
 

@@ -43,6 +43,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def load_models(paths: list[str], dataset, device):
     """NamedModels for ``paths``, checked against the dataset's class table."""
+    from caml_seg.config import run_setting
     from caml_seg.models import load_checkpoint
     from caml_seg.models.checkpoint import check_classes
     from caml_seg.viz.cli import model_names
@@ -52,6 +53,7 @@ def load_models(paths: list[str], dataset, device):
     for name, path in zip(model_names(paths), paths, strict=True):
         model, info = load_checkpoint(path, device=device)
         check_classes(info, dataset.classes, f"the dataset {dataset.name!r}")
+        info["register_aerial"] = run_setting(path, "register_aerial", "none")  # as it was trained
         models.append(NamedModel(name, model, info))
     return models
 

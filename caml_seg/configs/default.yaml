@@ -22,6 +22,10 @@ data:                      # what to train and validate on
   val_sequences: null
   skip_bad: false          # skip frames with bad files (corrupt PNG, wrong size, bad labels, ...) and report them
                            # at the end, instead of stopping at the first (also --skip-bad)
+  register_aerial: none    # none | ground_plane: warp the drone's images (and its labels) into the ground camera's
+                           # pixel grid through the world's ground plane, from both robots' poses (no depth needed;
+                           # synthetic data only; what lies above the floor is smeared): caml_seg/data/register.py.
+                           # eval and predict read it from the run's config.yaml
 
 model:                     # which network
   variant: null            # fcn | aml | caml | prefusion (also --variant)

@@ -10,6 +10,11 @@ A sample is::
 and with ``aux_labels`` also ``"aux_label": {"aerial": (S,S) int64}``, each non-ego robot's
 label of its own view (255 where it has none), for the auxiliary heads.
 
+With ``register_aerial="ground_plane"`` every non-ego robot's images (and its aux label) are
+warped into the ego camera's pixel grid through the world's ground plane from the frame's poses
+(:mod:`caml_seg.data.register`), after the cache: pixels that cannot be registered are 0 in RGB
+and depth, 255 in the label; at a frame without the ego robot the other robots are absent.
+
 Keys are roles (``ground``, ``aerial``), never the dataset's own agent names, so one model serves
 synthetic data (``ground``/``drone``) and CoPeD (``wanda``/``race1``) alike. Inputs that are
 absent at a frame (a robot dropped a frame, a sensor is missing) are zeros with ``present`` False,
@@ -54,6 +59,7 @@ from torch.utils.data import Dataset, get_worker_info
 
 from caml_seg.data.check import read_agent
 from caml_seg.data.format import IGNORE_INDEX, MODALITIES, ROLES, DatasetReader, mm_to_depth
+from caml_seg.data.register import check_mode, ground_plane_z, register_views
 from caml_seg.errors import DataError, UsageError
 
 RGB_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -155,6 +161,7 @@ class SegmentationDataset(Dataset):
     """Frames of one or more sequences as model-ready samples (see module docstring).
 
     ``skips``: a :class:`SkipLog` turns bad frames into counted skips; None (default) raises.
+    ``register_aerial``: ``"none"`` (default) or ``"ground_plane"`` (see the module docstring).
     """
 
     def __init__(
@@ -169,6 +176,7 @@ class SegmentationDataset(Dataset):
         cache: FrameCache | None = None,
         skips: SkipLog | None = None,
         aux_labels: bool = False,
+        register_aerial: str = "none",
     ):
         self.cache = cache
         #: also load every non-ego robot's own label (sample["aux_label"][role]; auxiliary heads)
@@ -192,6 +200,9 @@ class SegmentationDataset(Dataset):
             except KeyError:
                 self.agent_of_role[role] = None  # the dataset has no such robot: always absent
         self.ego = info.ego
+        self.register_aerial = check_mode(register_aerial)
+        #: world z of the plane the non-ego views are registered through (None: not registered)
+        self.plane_z = ground_plane_z(info, self.root) if register_aerial == "ground_plane" else None
         seqs = list(sequences) if sequences is not None else info.sequences
         unknown = [s for s in seqs if s not in info.sequences and not _SLICE.match(s)]
         if unknown:
@@ -232,7 +243,8 @@ class SegmentationDataset(Dataset):
     def raw(self, i: int) -> dict:
         """Frame ``i`` decoded, checked and resized, before normalisation: ``{(role, modality):
         uint8 RGB (S,S,3) | uint16 depth in mm (S,S) | None, "label": uint8 (S,S) | None}``.
-        Served from the :class:`FrameCache` when one is attached; bad files raise DataError."""
+        Served from the :class:`FrameCache` when one is attached; bad files raise DataError. With
+        ``register_aerial``, the non-ego robots' images are registered (warped after the cache)."""
         seq, frame = self.items[i]
         out = {}
         label = None
@@ -241,6 +253,9 @@ class SegmentationDataset(Dataset):
             own = agent == self.ego
             kinds = (*self.modalities, "label") if own or self.aux_labels else self.modalities
             images = {} if agent is None else self._images(seq, frame, agent, kinds)
+            if self.plane_z is not None and not own and agent in frame["agents"]:
+                images = register_views(images, frame["agents"].get(self.ego), frame["agents"][agent],
+                                        self.plane_z, self.size, self.reader.info.meta)
             for m in self.modalities:
                 out[role, m] = images.get(m)
             if own:

@@ -12,12 +12,13 @@ a model sees and the point clouds still line up.
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from caml_seg.data.check import read_agent
 from caml_seg.data.format import MODALITIES, ROLES, DatasetReader, mm_to_depth
+from caml_seg.data.register import plane_warp, scale_intrinsics
 from caml_seg.data.torch_dataset import normalize_rgb, resize
 from caml_seg.errors import DataError, UsageError
 
@@ -55,18 +56,6 @@ class Frame:
     index: int
     time: float
     agents: dict[str, AgentFrame] = field(default_factory=dict)  # role → AgentFrame
-
-
-def scale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
-    """K for an image resized from ``src_wh`` to ``dst_wh`` (pixel centres at integer coordinates)."""
-    sx, sy = dst_wh[0] / src_wh[0], dst_wh[1] / src_wh[1]
-    K2 = np.array(K, dtype=np.float64)
-    K2[0, 0] *= sx
-    K2[0, 1] *= sx
-    K2[1, 1] *= sy
-    K2[0, 2] = (K2[0, 2] + 0.5) * sx - 0.5
-    K2[1, 2] = (K2[1, 2] + 0.5) * sy - 0.5
-    return K2
 
 
 def load_agent(reader: DatasetReader, sequence: str, frame: dict, name: str, role: str,
@@ -135,6 +124,24 @@ def camera_centers(reader: DatasetReader, sequence: str) -> dict[str, np.ndarray
         for name, entry in frame["agents"].items():
             centers.setdefault(role_of[name], []).append([row[3] for row in entry["T_world_cam"][:3]])
     return {role: np.asarray(c, dtype=np.float64) for role, c in centers.items()}
+
+
+def registered(frame: Frame, plane_z: float, ego: str = "ground") -> Frame:
+    """``frame`` with every other robot's images warped into the ``ego`` robot's camera through
+    the plane ``z = plane_z`` (``register_aerial=ground_plane``, :mod:`caml_seg.data.register`);
+    without the ego robot at the frame the others are left out (they cannot be registered). Only
+    the images change (K and pose stay the robot's own): a model's input, not a point cloud."""
+    me = frame.agents.get(ego)
+    agents = {}
+    for role, a in frame.agents.items():
+        if role == ego:
+            agents[role] = a
+        elif me is not None:
+            warp = plane_warp(me.K, me.T_world_cam, a.K, a.T_world_cam, plane_z, me.resolution, a.resolution)
+            agents[role] = replace(a, rgb=None if a.rgb is None else warp.apply(a.rgb, "rgb"),
+                                   depth_mm=None if a.depth_mm is None else warp.apply(a.depth_mm, "depth"),
+                                   label=None if a.label is None else warp.apply(a.label, "label"))
+    return replace(frame, agents=agents)
 
 
 def model_batch(frame: Frame, size: int) -> dict:

@@ -18,7 +18,7 @@ import numpy as np
 from caml_seg.data.format import DatasetReader
 from caml_seg.viz import entities as ent
 from caml_seg.viz import strips as st
-from caml_seg.viz.frames import Frame, camera_centers, iter_frames, model_batch
+from caml_seg.viz.frames import Frame, camera_centers, iter_frames, model_batch, registered
 from caml_seg.viz.geometry import auto_stride, confusion_counts, error_map
 
 #: The robot whose view the models segment (caml_seg.models.segmenter.EGO).
@@ -99,20 +99,25 @@ def log_frame(rec, frame: Frame, preds: dict, errors: dict, mious: dict, running
     return shown
 
 
-def predict(models: Sequence[NamedModel], frame: Frame, size: int, device, dtype=None) -> dict[str, np.ndarray]:
+def predict(models: Sequence[NamedModel], frame: Frame, size: int, device, dtype=None,
+            plane_z: float | None = None) -> dict[str, np.ndarray]:
     """model name → (S, S) uint8 class ids for the ego robot's view, computed under autocast to
-    ``dtype`` (None: fp32; see caml_seg.precision)."""
+    ``dtype`` (None: fp32; see caml_seg.precision). A model whose ``info["register_aerial"]`` is
+    ``ground_plane`` sees the drone registered through the plane ``z = plane_z``."""
     import torch
 
     from caml_seg import precision
 
-    batch = model_batch(frame, size)
-    inputs = {r: {m: x.to(device) for m, x in d.items()} for r, d in batch["inputs"].items()}
-    present = {r: {m: x.to(device) for m, x in d.items()} for r, d in batch["present"].items()}
+    batches = {}
     out = {}
     with torch.inference_mode(), precision.autocast(torch.device(device), dtype):
         for nm in models:
-            logits = nm.model(inputs, present)
+            mode = nm.info.get("register_aerial", "none")
+            if mode not in batches:
+                batch = model_batch(frame if mode == "none" else registered(frame, plane_z, EGO), size)
+                batches[mode] = ({r: {m: x.to(device) for m, x in d.items()} for r, d in batch["inputs"].items()},
+                                 {r: {m: x.to(device) for m, x in d.items()} for r, d in batch["present"].items()})
+            logits = nm.model(*batches[mode])
             out[nm.name] = logits.argmax(dim=1)[0].to("cpu", torch.uint8).numpy()
     return out
 
@@ -170,6 +175,11 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
 
     if models and size is None:
         raise ValueError("predictions need a model input size")
+    plane_z = None
+    if any(nm.info.get("register_aerial", "none") != "none" for nm in models):
+        from caml_seg.data.register import ground_plane_z
+
+        plane_z = ground_plane_z(reader.info, reader.root)
     num_classes = reader.info.num_classes
     lut = st.palette(reader.info.classes)
     totals = {nm.name: ConfusionMatrix(num_classes) for nm in models}
@@ -202,7 +212,7 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
         last = offset + frame.time - seq_start
 
         ego = frame.agents.get(EGO)
-        preds = predict(models, frame, size, device, dtype) if models and ego is not None and ego.rgb is not None else {}
+        preds = predict(models, frame, size, device, dtype, plane_z) if models and ego is not None and ego.rgb is not None else {}
         t2 = time.perf_counter()
         stats.forward_s += t2 - t1
 
