@@ -219,3 +219,14 @@ def test_predict_registers_as_the_dataset_does(worlds):
         for role in ("ground", "aerial"):
             for m in ("rgb", "depth"):
                 assert torch.equal(batch["inputs"][role][m][0], ds[i]["inputs"][role][m])
+
+
+def test_the_experiments_reg_extra():
+    from caml_seg.experiment.protocol import EXTRAS, RUNS, active_rows, active_runs
+
+    assert "reg" in EXTRAS and "caml_reg" not in active_runs(())
+    assert RUNS["caml_reg"].variant == "caml" and RUNS["caml_reg"].overrides == ("register_aerial=ground_plane",)
+    rows = {r.id: r for r in active_rows(["reg"], only=["caml_reg"])}
+    assert set(rows) == {"caml_reg", "caml_reg_teacher", "caml_reg_ground", "caml_reg_control"}
+    assert rows["caml_reg_teacher"].checkpoint == "teacher.pt" and rows["caml_reg_ground"].agents == ["ground"]
+    assert rows["caml_reg_control"].agents == "control"

@@ -20,6 +20,10 @@ paper starts from ImageNet.
 ``caml_aux``       extra ``aux``: CAML with an auxiliary segmentation head on the drone's own
                    trunk, trained on the drone's labels (``aux_weight``)
 ``caml_scratch``   extra ``scratch``: CAML with every trunk from scratch (no stand-in)
+``caml_reg``       extra ``reg``: CAML with the drone's view registered into the ground camera
+                   through the ground plane (``register_aerial=ground_plane``, teacher and
+                   student, :mod:`caml_seg.data.register`); its drone-from-another-frame control
+                   is the other frame's drone view registered with that frame's poses
 =================  ==========================================================================
 
 Every row is evaluated on the validation worlds and the held-out test worlds. Controls: the
@@ -71,6 +75,7 @@ RUNS = {
     "rgb2": Run("caml", ("alpha=0.0",), teacher_from="caml"),
     "caml_aux": Run("caml", ("aux_weight=0.5",), extra="aux"),
     "caml_scratch": Run("caml", pretrained=False, extra="scratch"),
+    "caml_reg": Run("caml", ("register_aerial=ground_plane",), extra="reg"),
 }
 EXTRAS = sorted({r.extra for r in RUNS.values() if r.extra})
 
@@ -104,11 +109,17 @@ ROWS = [
     Row("caml_scratch", "CAML, trunks from scratch", "caml_scratch"),
     Row("caml_scratch_teacher", "CAML from scratch, teacher", "caml_scratch", "teacher.pt"),
     Row("caml_scratch_control", "CAML from scratch, drone from another frame", "caml_scratch", agents="control"),
+    Row("caml_reg", "CAML, drone registered (ground plane)", "caml_reg"),
+    Row("caml_reg_teacher", "CAML registered, teacher", "caml_reg", "teacher.pt"),
+    Row("caml_reg_ground", "CAML registered, ground robot alone", "caml_reg", agents=["ground"]),
+    Row("caml_reg_control", "CAML registered, drone from another frame", "caml_reg", agents="control"),
 ]
 ROW = {r.id: r for r in ROWS}
 #: (teacher row, its student's CE-only twin row): the teacher − twin gap checked before the report
 GAPS = {"aml": ("aml_teacher", "fcn"), "caml": ("caml_teacher", "rgb2"), "caml_aux": ("caml_aux_teacher", "rgb2"),
-        "caml_scratch": ("caml_scratch_teacher", None)}
+        "caml_scratch": ("caml_scratch_teacher", None),
+        # its CE-only twin would be a registered two-robot RGB student, which the protocol does not train
+        "caml_reg": ("caml_reg_teacher", None)}
 
 
 def active_runs(extras, only=None) -> list[str]:
