@@ -51,6 +51,9 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument("--extras", metavar="X[,X]", default=None,
                    help=f"extra rows beyond the paper's: {', '.join(EXTRAS)} ('' = none; default: all of them, "
                         "none with --sweep)")
+    p.add_argument("--only", metavar="RUN[,RUN]", default=None,
+                   help="train and report only these runs (of fcn, aml, caml, prefusion, rgb2 and the --extras "
+                        "runs, e.g. caml_reg) and the runs whose teacher they reuse (default: all)")
     p.add_argument("--sweep", metavar="noise=S[,S...]", default=None,
                    help="run the protocol at each ground-sensor degradation severity (FCN, AML, CAML, two-robot "
                         "RGB and their controls) and write its section of the results file, e.g. noise=0,1,2,3")

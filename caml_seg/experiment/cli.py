@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from caml_seg.experiment.protocol import EXTRAS, run_experiment
+from caml_seg.experiment.protocol import EXTRAS, active_runs, run_experiment
 from caml_seg.experiment.report import (
     _fmt,
     main_split,
@@ -57,6 +57,16 @@ def main_cli(args) -> int:
     unknown = [x for x in extras if x not in EXTRAS]
     if unknown:
         raise UsageError(f"unknown --extras {unknown}; known: {', '.join(EXTRAS)}")
+    only = None
+    if getattr(args, "only", None) is not None:
+        only = _csv(args.only, "--only")
+        known = active_runs(extras)
+        bad = [r for r in only if r not in known]
+        if bad or not only:
+            raise UsageError(f"--only {args.only!r}: runs {bad or only} are not among this experiment's runs "
+                             f"({', '.join(known)}; an extra's run needs its --extras)")
+        if sweep:
+            raise UsageError("--only restricts the protocol's runs; --sweep runs its own set")
     command = "caml-seg " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["experiment"] else "caml-seg experiment"
     for name in ("test_sequences", "pretrain_sequences"):
         if getattr(args, name) < 0:
@@ -86,7 +96,7 @@ def main_cli(args) -> int:
                              args.preset, list(args.overrides), data_seed=args.data_seed, progress=not args.quiet,
                              test_sequences=args.test_sequences, fps=args.fps, noise=args.noise, extras=extras,
                              pretrain_sequences=args.pretrain_sequences, pretrain_epochs=args.pretrain_epochs,
-                             train_size=size, command=command)
+                             train_size=size, only=only, command=command)
     report = Path(args.results)
     write_plots(results, report.parent)
     write_report(results, report, command)
