@@ -17,6 +17,7 @@ key=value overrides apply to every training run (e.g. epochs=20 class_weights=me
 examples:
   caml-seg experiment --seeds 0,1,2 class_weights=median_freq    # CPU-sized: hours on 2 cores
   caml-seg experiment --worlds indoor --seeds 0 --extras ''       # the paper's rows only
+  caml-seg experiment --worlds indoor --seeds 0 --extras reg --only caml_reg   # one extra's run alone
   caml-seg experiment --sweep noise=0,1,2,3 --seeds 0,1 --out runs/sweep   # CAML against ground degradation
   caml-seg experiment --seeds 0,1,2 --preset paper --gen-size 224 --frames 60   # GPU
 """
