@@ -17,6 +17,7 @@ key=value overrides apply to every training run (e.g. epochs=20 class_weights=me
 examples:
   caml-seg experiment --seeds 0,1,2 class_weights=median_freq    # CPU-sized: hours on 2 cores
   caml-seg experiment --worlds indoor --seeds 0 --extras ''       # the paper's rows only
+  caml-seg experiment --worlds indoor --seeds 0 --extras reg --only caml_reg   # one extra's run alone
   caml-seg experiment --sweep noise=0,1,2,3 --seeds 0,1 --out runs/sweep   # CAML against ground degradation
   caml-seg experiment --seeds 0,1,2 --preset paper --gen-size 224 --frames 60   # GPU
 """
@@ -51,6 +52,9 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument("--extras", metavar="X[,X]", default=None,
                    help=f"extra rows beyond the paper's: {', '.join(EXTRAS)} ('' = none; default: all of them, "
                         "none with --sweep)")
+    p.add_argument("--only", metavar="RUN[,RUN]", default=None,
+                   help="train and report only these runs (of fcn, aml, caml, prefusion, rgb2 and the --extras "
+                        "runs, e.g. caml_reg) and the runs whose teacher they reuse (default: all)")
     p.add_argument("--sweep", metavar="noise=S[,S...]", default=None,
                    help="run the protocol at each ground-sensor degradation severity (FCN, AML, CAML, two-robot "
                         "RGB and their controls) and write its section of the results file, e.g. noise=0,1,2,3")
