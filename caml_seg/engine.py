@@ -167,6 +167,8 @@ class Stage:
             "val_miou": None if math.isnan(val_miou) else float(val_miou),
             "best_val_miou": None if self.best == -math.inf else float(self.best),
             "state_dict": {k: v.detach().to("cpu", copy=copy).contiguous() for k, v in self.model.state_dict().items()},
+            # a data setting the model needs at inference too (eval and predict read it from here)
+            "register_aerial": self.cfg.data.register_aerial,
         }
         if full:
             ckpt["optimizer"] = self.optimizer.state_dict()

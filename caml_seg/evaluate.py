@@ -102,8 +102,8 @@ def _load_for_eval(checkpoint, data, split: str, device: str, amp: bool = True):
 
     dev = select_device(device)
     model, info = load_checkpoint(checkpoint, dev)
-    # the data settings a model was trained with, from its run's config.yaml (not in the checkpoint)
-    info["register_aerial"] = run_setting(info["path"], "register_aerial", "none")
+    # the data settings a model was trained with: from the checkpoint, else (older checkpoints) its run's config.yaml
+    info["register_aerial"] = info.get("register_aerial") or run_setting(info["path"], "register_aerial", "none")
     reader = DatasetReader(data)
     check_classes(info, reader.info.classes, reader.root)
     sequences = None

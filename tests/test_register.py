@@ -230,3 +230,26 @@ def test_the_experiments_reg_extra():
     assert set(rows) == {"caml_reg", "caml_reg_teacher", "caml_reg_ground", "caml_reg_control"}
     assert rows["caml_reg_teacher"].checkpoint == "teacher.pt" and rows["caml_reg_ground"].agents == ["ground"]
     assert rows["caml_reg_control"].agents == "control"
+
+
+def test_a_checkpoint_carries_its_registration_out_of_its_run_folder(worlds, tmp_path):
+    """eval and predict read how a model was trained from the checkpoint itself, so that a
+    student.pt copied away from its run's config.yaml is still evaluated registered."""
+    import shutil
+
+    from caml_seg.cli import main
+    from caml_seg.models import load_checkpoint
+
+    root = worlds[0]
+    assert main(["train", "--variant", "caml", "--data", str(root), "--out", str(tmp_path / "run"), "size=48",
+                 "encoder=tiny", "batch_size=4", "workers=0", "progress=false", "epochs=1",
+                 "register_aerial=ground_plane"]) == 0
+    alone = tmp_path / "elsewhere"
+    alone.mkdir()
+    shutil.copy(tmp_path / "run" / "student.pt", alone / "student.pt")
+    assert not (alone / "config.yaml").exists()
+    _, info = load_checkpoint(alone / "student.pt", torch.device("cpu"))
+    assert info["register_aerial"] == "ground_plane"
+    out = tmp_path / "eval.json"
+    assert main(["eval", str(alone / "student.pt"), "--data", str(root), "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["register_aerial"] == "ground_plane"

@@ -53,7 +53,8 @@ def load_models(paths: list[str], dataset, device):
     for name, path in zip(model_names(paths), paths, strict=True):
         model, info = load_checkpoint(path, device=device)
         check_classes(info, dataset.classes, f"the dataset {dataset.name!r}")
-        info["register_aerial"] = run_setting(path, "register_aerial", "none")  # as it was trained
+        # as it was trained: from the checkpoint, else (older checkpoints) its run's config.yaml
+        info["register_aerial"] = info.get("register_aerial") or run_setting(path, "register_aerial", "none")
         models.append(NamedModel(name, model, info))
     return models
 

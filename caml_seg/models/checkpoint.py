@@ -93,7 +93,8 @@ def load_checkpoint(path_or_run_dir, device="cpu"):
     """``(model, info)`` from a run folder (its deployed student) or a teacher/student .pt file.
 
     ``model`` is in eval mode on ``device``; ``info`` holds ``variant``, ``stage``, ``classes``,
-    ``num_classes``, ``size``, ``inputs`` ([(role, modality)]), ``epoch``, ``val_miou``, ``path``.
+    ``num_classes``, ``size``, ``inputs`` ([(role, modality)]), ``epoch``, ``val_miou``, ``path``,
+    ``register_aerial`` (None in checkpoints older than the key).
     """
     from caml_seg.errors import CamlSegError, DataError
     from caml_seg.models.build import build_model
@@ -119,5 +120,7 @@ def load_checkpoint(path_or_run_dir, device="cpu"):
         "val_miou": ckpt.get("val_miou"),
         "path": ckpt["path"],
         "build": dict(ckpt["build"]),
+        # how the drone's view was registered in training (None: a checkpoint from before the key)
+        "register_aerial": ckpt.get("register_aerial"),
     }
     return model, info
