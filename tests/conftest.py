@@ -103,12 +103,18 @@ def drone_labelled_dataset(tmp_path_factory):
 
 
 class _Runs:
-    """``runs(variant)``: the run folder of ``variant`` trained on ``tiny_dataset`` at full
-    ResNet-18 size, ``epochs`` epochs per stage at 64², trained on first use and shared by every
-    test of the session that needs a real run."""
+    """``runs(variant)``: the run folder of ``variant`` trained on ``tiny_dataset``, ``epochs``
+    epochs per stage at 64², trained on first use and shared by every test of the session that
+    needs a real run. On the tiny encoder (tiny_encoder.py), so only processes that register it
+    can load them: what these runs show (every variant learns, a complete run folder, evaluation
+    with robots left out) is not about ResNet-18, and a ResNet-18 CAML run writes 1.2 GB of
+    checkpoints. The tiny encoder needs more steps and a larger rate than ResNet-18 to learn the
+    world: at 8 epochs and lr 0.01 every variant's best validation mIoU is 0.1 or more above the
+    bar test_train sets; at ResNet-18's 3 epochs and lr 0.001 the tiny students stay at the
+    majority baseline."""
 
-    epochs = 3
-    settings = ["size=64", "batch_size=4", "workers=0", "progress=false"]
+    epochs = 8
+    settings = ["size=64", "batch_size=4", "workers=0", "progress=false", "encoder=tiny", "lr=0.01"]
 
     def __init__(self, data, root):
         self.data, self.root, self.done = data, root, {}

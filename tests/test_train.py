@@ -17,7 +17,7 @@ from caml_seg.losses import cross_entropy
 from caml_seg.metrics import ConfusionMatrix
 from caml_seg.models import VARIANTS, build_model, load_checkpoint, stages_of
 
-# ``runs`` (conftest.py): each variant trained once per test session at full ResNet-18 size,
+# ``runs`` (conftest.py): each variant trained once per test session on the tiny encoder,
 # ``runs.epochs`` epochs per stage, shared with the other test files
 
 

@@ -58,9 +58,16 @@ def browser():
 
 
 @pytest.fixture(scope="module")
-def caml_run(runs):
-    """A real CAML run (teacher and student), the session's shared one (conftest.py)."""
-    return runs("caml")
+def caml_run(tiny_dataset, tmp_path_factory):
+    """A real CAML run (teacher and student), one epoch each, on a small real encoder: the command
+    is served by a fresh ``python -m caml_seg``, which cannot load the session's shared runs
+    (conftest.py), trained on the test-only encoder=tiny; on ResNet-18 it would write 1.2 GB."""
+    from caml_seg.cli import main
+
+    out = tmp_path_factory.mktemp("viewer") / "caml"
+    assert main(["train", "--variant", "caml", "--data", str(tiny_dataset), "--out", str(out), "epochs=1", "size=64",
+                 "batch_size=4", "workers=0", "progress=false", "encoder=tu-lcnet_035"]) == 0
+    return out
 
 
 # --------------------------------------------------------------------------- the dataset on disk
