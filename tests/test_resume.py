@@ -32,9 +32,13 @@ RUN = Path(__file__).with_name("run_caml_seg.py")  # caml-seg with --kill
 
 def _args(data, out, *extra):
     # checkpoint_every=1: the resumable checkpoint after every epoch, so that every kill point is
-    # reached (by default it is written every checkpoint_minutes and after a stage's last epoch)
+    # reached (by default it is written every checkpoint_minutes and after a stage's last epoch).
+    # The tiny encoder (tiny_encoder.py): resuming is the same code whatever the model (on ResNet-18
+    # these runs wrote 5 GB of checkpoints); at lr 0.01, since at ResNet-18's 0.001 the tiny
+    # student never improves after epoch 1 and the kill between best and last is never reached
     return ["train", "--variant", "aml", "--data", str(data), "--out", str(out), "epochs=3", "size=32",
-            "batch_size=4", "threads=1", "workers=0", "progress=false", "checkpoint_every=1", *extra]
+            "batch_size=4", "threads=1", "workers=0", "progress=false", "checkpoint_every=1", "encoder=tiny",
+            "lr=0.01", *extra]
 
 
 def _run(args, kill=None):
