@@ -34,8 +34,12 @@ def _drone_miou(model, data, sequences) -> float:
 
 @pytest.fixture(scope="module")
 def teachers(drone_labelled_dataset, tmp_path_factory):
+    # the tiny encoder: the aux head sits on the drone's own trunk whatever trunk it is (two ResNet-18
+    # CAML runs wrote 2.4 GB); it learns the drone's view in 8 teacher epochs at lr 0.01 (drone mIoU
+    # about 0.58 against 0.13 untrained), where ResNet-18 did in 4 at 0.001
     root = tmp_path_factory.mktemp("aux")
-    return {aux: _teacher(drone_labelled_dataset, root / f"aux{aux}", aux) for aux in (0.0, 1.0)}
+    return {aux: _teacher(drone_labelled_dataset, root / f"aux{aux}", aux, "encoder=tiny", "lr=0.01", "teacher_epochs=8")
+            for aux in (0.0, 1.0)}
 
 
 def test_the_aux_gradient_reaches_the_drone_trunk_and_its_head_learns_the_drone_view(teachers, drone_labelled_dataset):
@@ -46,7 +50,8 @@ def test_the_aux_gradient_reaches_the_drone_trunk_and_its_head_learns_the_drone_
                                                  plain.encoders["aerial_rgb"].state_dict().values(), strict=True)]
     assert not all(changed)
     # against an untrained head, on the drone's labels of the validation world (never trained on)
-    untrained = build_model("caml", "teacher", 4, decoder=aux.build_args["decoder"], aux_heads=True).eval()
+    untrained = build_model("caml", "teacher", 4, decoder=aux.build_args["decoder"], encoder=aux.build_args["encoder"],
+                            aux_heads=True).eval()
     val = ["seq_002"]
     trained, before = _drone_miou(aux, drone_labelled_dataset, val), _drone_miou(untrained, drone_labelled_dataset, val)
     assert trained > before + 0.2, (trained, before)
