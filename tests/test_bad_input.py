@@ -33,9 +33,10 @@ TRAIN = ["epochs=1", f"size={SIZE}", "batch_size=4", "workers=0", "progress=fals
 
 
 def make_checkpoint(path: Path, variant: str, stage: str, classes=CLASSES) -> Path:
-    """A checkpoint as training writes it, of an untrained model (fast)."""
+    """A checkpoint as training writes it, of an untrained model on the tiny encoder (fast, and
+    100 kB instead of ResNet-18's 50-100 MB: what is refused or read is the file, not the model)."""
     torch.manual_seed(0)
-    model = build_model(variant, stage, len(classes), decoder="fcn4s")
+    model = build_model(variant, stage, len(classes), decoder="fcn4s", encoder="tiny")
     save_checkpoint({"build": dict(model.build_args), "inputs": [list(x) for x in model.inputs],
                      "classes": classes, "size": SIZE, "epoch": 1, "epochs": 1, "val_miou": None,
                      "state_dict": model.state_dict()}, path)
@@ -179,9 +180,12 @@ def test_a_bad_frame_read_by_a_loader_worker_is_the_same_clear_error(ds, ckpts, 
         "train": ["train", "--variant", "fcn", "--data", ds, "--out", tmp_path / "run", *TRAIN, "workers=1",
                   "cache_gb=0"],
     }
+    # caml-seg with the test-only encoder=tiny registered (the checkpoints' encoder), nothing else
+    run_caml_seg = REPO / "tests" / "run_caml_seg.py"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
     for name, argv in cmds.items():
-        p = subprocess.run([sys.executable, "-m", "caml_seg", *map(str, argv)], capture_output=True, text=True,
-                           cwd=REPO, timeout=300)
+        p = subprocess.run([sys.executable, str(run_caml_seg), *map(str, argv)], capture_output=True, text=True,
+                           cwd=REPO, env=env, timeout=300)
         assert p.returncode == 2, (name, p.stdout, p.stderr)
         assert "Traceback" not in p.stderr, p.stderr
         assert f"caml-seg {name}: error: {ds / rel}: {why}" in p.stderr

@@ -317,7 +317,7 @@ def test_serve_listens_on_localhost_only(world):
 def test_bad_input_exits_2_with_a_message(world, capsys, monkeypatch, argv, needle):
     if not (world / "k5.pt").exists():
         torch.manual_seed(0)
-        m = build_model("fcn", "student", 5)
+        m = build_model("fcn", "student", 5, encoder="tiny")  # a class count, not a model, is refused
         save_checkpoint({"build": m.build_args, "inputs": [list(x) for x in m.inputs], "classes": [],
                          "size": 64, "state_dict": m.state_dict()}, world / "k5.pt")
         write_checkpoint(world / "s32.pt", "fcn", size=32)
