@@ -48,8 +48,10 @@ def test_bench_rejects_unknown_variant(capsys):
 
 def test_bench_train_run_times_two_real_runs(tiny_dataset, tmp_path, capsys):
     out = tmp_path / "e2e.json"
+    # a small real encoder (the runs are fresh `python -m caml_seg` processes, where the test-only
+    # encoder=tiny does not exist): the contract is the same, the checkpoints 7 MB instead of 220 MB a run
     code = main(["bench", "--train-run", "fcn", "--size", "32", "--data", str(tiny_dataset), "--json", str(out),
-                 "epochs=1", "batch_size=4", "workers=0"])
+                 "epochs=1", "batch_size=4", "workers=0", "encoder=tu-lcnet_035"])
     assert code == 0
     r = json.loads(out.read_text())
     assert r["variant"] == "fcn" and len(r["seconds_fp32"]) == len(r["seconds_amp"]) == 1

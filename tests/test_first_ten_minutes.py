@@ -1,6 +1,7 @@
 """What a newcomer types first: generate → train → eval → predict → view, each with its default
 options, in a fresh folder, as separate processes (the way a shell runs them). Only the sizes are
-made small (--frames, --size, epochs=, size=); everything else is the commands' defaults."""
+made small (--frames, --size, epochs=, size=); everything else is the commands' defaults. The
+single-sequence test, about the split and not the model, trains on a small encoder too."""
 
 from __future__ import annotations
 
@@ -122,7 +123,8 @@ def test_the_default_chain_on_a_fresh_folder(tmp_path):
 def test_a_single_sequence_trains_with_a_contiguous_tail_held_out(tmp_path):
     """The issue's own commands: generate --sequences 1, then train with no split settings."""
     caml_seg(tmp_path, "generate", "--frames", "6", "--size", "64", "--sequences", "1", "--out", "d", "--no-progress")
-    r = caml_seg(tmp_path, "train", "--variant", "fcn", "--data", "d", "--out", "run", *TRAIN_SMALL)
+    # a small real encoder (ResNet-18's checkpoints are 220 MB): the split does not depend on the model
+    r = caml_seg(tmp_path, "train", "--variant", "fcn", "--data", "d", "--out", "run", *TRAIN_SMALL, "encoder=tu-lcnet_035")
     assert "warning" in r.stderr and "optimistic" in r.stderr
     split = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["run"]["split"]
     # ceil(0.2 · 6) = 2 frames held out: the last two
