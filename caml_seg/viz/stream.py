@@ -112,7 +112,7 @@ def predict(models: Sequence[NamedModel], frame: Frame, size: int, device, dtype
     out = {}
     with torch.inference_mode(), precision.autocast(torch.device(device), dtype):
         for nm in models:
-            mode = nm.info.get("register_aerial", "none")
+            mode = nm.info.get("register_aerial") or "none"
             if mode not in batches:
                 batch = model_batch(frame if mode == "none" else registered(frame, plane_z, EGO), size)
                 batches[mode] = ({r: {m: x.to(device) for m, x in d.items()} for r, d in batch["inputs"].items()},
@@ -176,7 +176,7 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
     if models and size is None:
         raise ValueError("predictions need a model input size")
     plane_z = None
-    if any(nm.info.get("register_aerial", "none") != "none" for nm in models):
+    if any((nm.info.get("register_aerial") or "none") != "none" for nm in models):
         from caml_seg.data.register import ground_plane_z
 
         plane_z = ground_plane_z(reader.info, reader.root)
