@@ -54,3 +54,53 @@ def test_a_tiny_sweep_end_to_end(tmp_path, monkeypatch):
     # a rerun resumes (nothing to train) and replaces the section rather than adding one
     assert main(args) == 0
     assert report.read_text().count(SWEEP_BEGIN) == 1
+
+
+def _fake_sweep(world: str, levels: dict[str, float]) -> dict:
+    """A sweep.json of one world: at each level, CAML-column k scores base + k/100 at seed 0 and
+    2 points more at seed 1."""
+    from caml_seg.experiment.sweep import COLUMNS
+
+    results = {}
+    for level, base in levels.items():
+        rows = {c: [{"miou": base + k / 100, "iou": [0.5]}, {"miou": base + k / 100 + 0.02, "iou": [0.5]}]
+                for k, c in enumerate(COLUMNS)}
+        results[level] = {"worlds": {world: {"data": "d", "classes": ["floor"], "rows": rows, "curves": {}}},
+                          "seeds": [0, 1], "rows": list(COLUMNS), "settings": {"noise": float(level)}}
+    return {"sweep": "noise", "command": f"caml-seg experiment --sweep noise=1,3 --worlds {world}",
+            "levels": [float(x) for x in levels], "worlds": [world], "seeds": [0, 1], "results": results}
+
+
+def test_report_from_sweeps_run_apart_merges_their_worlds(tmp_path):
+    from caml_seg.errors import DataError
+    from caml_seg.experiment.sweep import COLUMNS, merge_sweeps
+
+    # indoor reached severities 1 and 3, outdoor (still running) only 1
+    (tmp_path / "in.json").write_text(json.dumps(_fake_sweep("indoor", {"1": 0.40, "3": 0.30})))
+    (tmp_path / "out.json").write_text(json.dumps(_fake_sweep("outdoor", {"1": 0.50})))
+    report = tmp_path / "results.md"
+    report.write_text("# Results\n\nkept\n")
+    assert main(["experiment", "--report-from", str(tmp_path / "in.json"), str(tmp_path / "out.json"),
+                 "--results", str(report)]) == 0
+    text = report.read_text()
+    assert text.startswith("# Results\n\nkept\n") and text.count(SWEEP_BEGIN) == 1
+    section = text.split(SWEEP_BEGIN)[1].split(SWEEP_END)[0]
+    assert "--worlds indoor ; caml-seg experiment --sweep noise=1,3 --worlds outdoor" in section
+    indoor, outdoor = section.split("### indoor")[1].split("### outdoor")
+    k, k_aml = COLUMNS.index("caml"), COLUMNS.index("aml")
+    # mean of base + k/100 and base + k/100 + 0.02; sample std 0.02/sqrt(2) = 1.4 points
+    cells = [c.strip() for c in next(ln for ln in indoor.splitlines() if ln.startswith("| 3 |")).strip("|").split("|")]
+    assert cells[1 + k] == f"{100 * (0.30 + k / 100 + 0.01):.1f} ± 1.4"
+    assert cells[1 + len(COLUMNS)] == f"{k - k_aml:+.1f} ± 0.0"  # CAML − AML, the same at both seeds
+    out_rows = [ln for ln in outdoor.splitlines() if ln.startswith("| ")][1:]  # below the header
+    assert [r.split("|")[1].strip() for r in out_rows] == ["1"]  # outdoor has no severity 3 yet
+    assert f"{100 * (0.50 + k / 100 + 0.01):.1f} ± 1.4" in out_rows[0]
+    # a sweep and an experiment's results.json do not mix
+    (tmp_path / "exp.json").write_text(json.dumps({"worlds": {}, "settings": {}, "rows": [], "seeds": [0]}))
+    before = report.read_text()
+    with pytest.raises(DataError, match="not a sweep") as err:
+        merge_sweeps([tmp_path / "in.json", tmp_path / "exp.json"])
+    assert "exp.json" in str(err.value)
+    assert main(["experiment", "--report-from", str(tmp_path / "in.json"), str(tmp_path / "exp.json"),
+                 "--results", str(report)]) != 0
+    assert report.read_text() == before  # nothing written

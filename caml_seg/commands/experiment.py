@@ -59,8 +59,9 @@ def register(sub) -> argparse.ArgumentParser:
                    help="run the protocol at each ground-sensor degradation severity (FCN, AML, CAML, two-robot "
                         "RGB and their controls) and write its section of the results file, e.g. noise=0,1,2,3")
     p.add_argument("--report-from", nargs="+", metavar="RESULTS_JSON", default=None,
-                   help="train nothing: write the report (--results) from experiments' results.json files, "
-                        "e.g. one per world run in parallel (also partial ones, while they run)")
+                   help="train nothing: write the report (--results) from experiments' results.json files, or the "
+                        "sweep's section from sweeps' sweep.json files, e.g. one per world run in parallel (also "
+                        "partial ones, while they run)")
     p.add_argument("--preset", choices=PRESETS, default="default", help="training preset: default (CPU-sized) or paper (224², 200 epochs; GPU)")
     p.add_argument("--out", metavar="DIR", default="runs/experiment", help="folder for all runs (default: runs/experiment)")
     p.add_argument("--results", metavar="FILE", default="docs/results.md", help="markdown report (default: docs/results.md)")

@@ -11,6 +11,7 @@ from pathlib import Path
 from caml_seg.experiment.protocol import EXTRAS, active_runs, run_experiment
 from caml_seg.experiment.report import (
     _fmt,
+    load_results,
     main_split,
     merge_results,
     rows_of,
@@ -34,10 +35,17 @@ def main_cli(args) -> int:
     from sim_worlds.classes import WORLDS
 
     if args.report_from:
-        results = merge_results(args.report_from)
         report = Path(args.results)
-        write_plots(results, report.parent)
         command = "caml-seg " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["experiment"] else "caml-seg experiment"
+        if "sweep" in load_results(args.report_from[0]):
+            from caml_seg.experiment.sweep import merge_sweeps, write_sweep_section
+
+            sweep = merge_sweeps(args.report_from)
+            write_sweep_section(sweep, report, sweep.get("command") or command)
+            print(f"wrote the sweep's section of {report} from {', '.join(args.report_from)}")
+            return 0
+        results = merge_results(args.report_from)
+        write_plots(results, report.parent)
         write_report(results, report, results.get("command") or command)
         print(f"wrote {report} from {', '.join(args.report_from)}")
         return 0
@@ -88,7 +96,7 @@ def main_cli(args) -> int:
                          args.preset, list(args.overrides), data_seed=args.data_seed, progress=not args.quiet,
                          test_sequences=args.test_sequences, fps=args.fps, extras=extras,
                          pretrain_sequences=args.pretrain_sequences, pretrain_epochs=args.pretrain_epochs,
-                         train_size=size)
+                         train_size=size, command=command)
         write_sweep_section(done, Path(args.results), command)
         print(f"wrote the sweep's section of {args.results} and {Path(args.out) / 'sweep.json'}")
         return 0

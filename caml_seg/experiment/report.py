@@ -3,6 +3,7 @@ tables and plots, written to docs/results.md (the text below the discussion mark
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import statistics
@@ -233,26 +234,41 @@ def write_report(results: dict, path: Path, command: str) -> None:
     write_bytes_atomic(path, text.encode())
 
 
+def load_results(path) -> dict:
+    """A results file (an experiment's ``results.json`` or a sweep's ``sweep.json``) as a dict."""
+    from caml_seg.errors import DataError
+
+    path = Path(path)
+    try:
+        res = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DataError(path, f"cannot be read as an experiment's results.json ({exc})") from None
+    if not isinstance(res, dict):
+        raise DataError(path, "is not an experiment's results.json (not a JSON object)")
+    return res
+
+
 def merge_results(paths) -> dict:
     """One results dict from the ``results.json`` of experiments run apart (e.g. one per world, in
     parallel): their worlds side by side. They must share settings and rows."""
+    return merge_loaded([(Path(p), load_results(p)) for p in paths])
+
+
+def merge_loaded(items: list[tuple[Path, dict]]) -> dict:
+    """:func:`merge_results` of results already read, each with the file it came from."""
     from caml_seg.errors import DataError
 
     merged = None
-    for path in paths:
-        path = Path(path)
-        try:
-            res = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise DataError(path, f"cannot be read as an experiment's results.json ({exc})") from None
-        if not isinstance(res, dict) or "worlds" not in res or "settings" not in res:
+    first = items[0][0] if items else None
+    for path, res in items:
+        if "worlds" not in res or "settings" not in res:
             raise DataError(path, "is not an experiment's results.json (no worlds / settings)")
         if merged is None:
-            merged = res
+            merged = copy.deepcopy(res)
             continue
         for key in ("settings", "rows"):
             if res.get(key) != merged.get(key):
-                raise DataError(path, f"its {key} differ from {paths[0]}'s: these experiments do not compare")
+                raise DataError(path, f"its {key} differ from {first}'s: these experiments do not compare")
         clash = set(res["worlds"]) & set(merged["worlds"])
         if clash:
             raise DataError(path, f"holds world(s) {sorted(clash)} already in another of the files")

@@ -58,7 +58,7 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
 def run_sweep(out: Path, levels: list[float], worlds: list[str], seeds: list[int], frames: int, sequences: int,
               gen_size: int, preset: str, overrides: list[str], *, data_seed: int = 0, progress: bool = True,
               test_sequences: int = 0, fps: float = 1.0, extras=(), pretrain_sequences: int = 0,
-              pretrain_epochs: int = 8, train_size: int = 96) -> dict:
+              pretrain_epochs: int = 8, train_size: int = 96, command: str = "") -> dict:
     """Run the protocol at every severity; returns (and writes to ``out/sweep.json``) every level's results."""
     from caml_seg.metrics import json_safe
 
@@ -68,7 +68,8 @@ def run_sweep(out: Path, levels: list[float], worlds: list[str], seeds: list[int
                            progress) for w in STAND_IN_WORLDS]
         stand_in = pretrain_stand_in(out, pre, train_size, pretrain_epochs, progress)
     only = SWEEP_RUNS + [name for name, r in RUNS.items() if r.extra in extras]
-    sweep = {"sweep": "noise", "levels": levels, "worlds": worlds, "seeds": seeds, "results": {}}
+    sweep = {"sweep": "noise", "command": command, "levels": levels, "worlds": worlds, "seeds": seeds,
+             "results": {}}
     for level in levels:
         if progress:
             print(f"\n##### ground sensor degradation: noise severity {level:g} #####", flush=True)
@@ -78,6 +79,29 @@ def run_sweep(out: Path, levels: list[float], worlds: list[str], seeds: list[int
         sweep["results"][f"{level:g}"] = res
         write_bytes_atomic(out / "sweep.json", (json.dumps(json_safe(sweep), indent=1) + "\n").encode())
     return sweep
+
+
+def merge_sweeps(paths) -> dict:
+    """One sweep from the ``sweep.json`` of sweeps run apart (e.g. one per world, in parallel): at
+    each severity their worlds side by side (:func:`~caml_seg.experiment.report.merge_loaded`); a
+    severity that only some of them reached yet keeps the worlds it has."""
+    from caml_seg.errors import DataError
+    from caml_seg.experiment.report import load_results, merge_loaded
+
+    loaded = [(Path(p), load_results(p)) for p in paths]
+    for path, sw in loaded:
+        if sw.get("sweep") != "noise" or not isinstance(sw.get("results"), dict):
+            raise DataError(path, "is not a sweep's sweep.json (no sweep / results): --report-from takes either "
+                                  "experiments' results.json files or sweeps' sweep.json files")
+    levels = sorted({float(k) for _, sw in loaded for k in sw["results"]})
+    worlds = list(dict.fromkeys(w for _, sw in loaded for w in sw["worlds"]))
+    commands = list(dict.fromkeys(sw.get("command") for _, sw in loaded if sw.get("command")))
+    merged = {"sweep": "noise", "command": " ; ".join(commands), "levels": levels, "worlds": worlds,
+              "seeds": sorted({s for _, sw in loaded for s in sw["seeds"]}), "results": {}}
+    for level in levels:
+        key = f"{level:g}"
+        merged["results"][key] = merge_loaded([(p, sw["results"][key]) for p, sw in loaded if key in sw["results"]])
+    return merged
 
 
 def _cell(ms: tuple[float, float], signed: bool = False) -> str:
@@ -133,9 +157,9 @@ def write_sweep_plot(sweep: dict, path: Path) -> Path:
     split = main_split(results[0])
     for k, world in enumerate(worlds):
         top, bottom = axes[0][k], axes[1][k]
+        here = [(lv, r) for lv, r in zip(levels, results, strict=True) if world in r["worlds"]]  # levels it reached
         for c in COLUMNS:
-            pts = [(lv, summary(r, split)[c][world]) for lv, r in zip(levels, results, strict=True)
-                   if c in summary(r, split)]
+            pts = [(lv, summary(r, split)[c][world]) for lv, r in here if c in summary(r, split)]
             m = [100 * p[1][0] for p in pts]
             e = [0 if math.isnan(p[1][1]) else 100 * p[1][1] for p in pts]
             top.errorbar([p[0] for p in pts], m, yerr=e, marker="o", capsize=3, label=ROW[c].label)
@@ -143,8 +167,8 @@ def write_sweep_plot(sweep: dict, path: Path) -> Path:
         top.set_ylabel(f"mIoU (%), {'held-out test' if split == 'test' else 'validation'}")
         top.legend(fontsize=7)
         for a, b in MARGINS:
-            ms = [margin(r, a, b, world, split) for r in results]
-            bottom.errorbar(levels, [100 * x[0] for x in ms], yerr=[0 if math.isnan(x[1]) else 100 * x[1] for x in ms],
+            ms = [margin(r, a, b, world, split) for _, r in here]
+            bottom.errorbar([lv for lv, _ in here], [100 * x[0] for x in ms], yerr=[0 if math.isnan(x[1]) else 100 * x[1] for x in ms],
                             marker="o", capsize=3, label=f"{ROW[a].label} − {ROW[b].label}")
         bottom.axhline(0, color="grey", lw=0.8)
         bottom.set_xlabel("ground sensor noise severity (caml-seg generate --noise)")
