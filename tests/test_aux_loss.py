@@ -66,3 +66,18 @@ def test_without_drone_labels_the_aux_term_changes_nothing(tiny_dataset, tmp_pat
         if key.startswith("aux."):
             continue
         assert torch.equal(value, shared[key]), key
+
+
+def test_the_experiment_has_the_four_cells_of_stand_in_and_aux():
+    """Issue 18's 2×2: {stand-in, scratch} × {drone aux loss, none}; the aux-from-scratch cell needs
+    both extras, and every cell has its ground-alone and wrong-frame rows."""
+    from caml_seg.experiment.protocol import RUNS, active_rows, active_runs
+
+    cells = {("caml", True, False), ("caml_aux", True, True), ("caml_scratch", False, False),
+             ("caml_scratch_aux", False, True)}
+    assert {(n, RUNS[n].pretrained, "aux_weight=0.5" in RUNS[n].overrides) for n, _, _ in cells} == cells
+    assert "caml_scratch_aux" not in active_runs(["scratch"]) and "caml_scratch_aux" not in active_runs(["aux"])
+    assert "caml_scratch_aux" in active_runs(["aux", "scratch"])
+    rows = {r.id: r for r in active_rows(["aux", "scratch"])}
+    for name, _, _ in cells:
+        assert rows[f"{name}_ground"].agents == ["ground"] and rows[f"{name}_control"].agents == "control"

@@ -20,6 +20,9 @@ paper starts from ImageNet.
 ``caml_aux``       extra ``aux``: CAML with an auxiliary segmentation head on the drone's own
                    trunk, trained on the drone's labels (``aux_weight``)
 ``caml_scratch``   extra ``scratch``: CAML with every trunk from scratch (no stand-in)
+``caml_scratch_aux`` extra ``scratch`` with ``aux``: CAML from scratch with the drone's auxiliary
+                   loss; with ``caml``, ``caml_aux`` and ``caml_scratch`` the four cells of
+                   {stand-in, scratch} × {aux, none}
 ``caml_featkd``    extra ``featkd``: CAML's student (from CAML's teacher) with feature-level
                    distillation too (``feat_kd_weight=1``): its fused stride-32 map, through a
                    1×1 adapter, pulled towards the teacher's (not in the paper)
@@ -78,10 +81,16 @@ RUNS = {
     "rgb2": Run("caml", ("alpha=0.0",), teacher_from="caml"),
     "caml_aux": Run("caml", ("aux_weight=0.5",), extra="aux"),
     "caml_scratch": Run("caml", pretrained=False, extra="scratch"),
+    "caml_scratch_aux": Run("caml", ("aux_weight=0.5",), pretrained=False, extra="scratch+aux"),
     "caml_featkd": Run("caml", ("feat_kd_weight=1.0",), teacher_from="caml", extra="featkd"),
     "caml_reg": Run("caml", ("register_aerial=ground_plane",), extra="reg"),
 }
-EXTRAS = sorted({r.extra for r in RUNS.values() if r.extra})
+EXTRAS = sorted({x for r in RUNS.values() if r.extra for x in r.extra.split("+")})
+
+
+def run_wanted(run: Run, extras) -> bool:
+    """A run is trained when every extra it names (``a+b``: both) is asked for."""
+    return run.extra is None or all(x in extras for x in run.extra.split("+"))
 
 
 @dataclass(frozen=True)
@@ -112,7 +121,14 @@ ROWS = [
     Row("caml_aux_control", "CAML + aux, drone from another frame", "caml_aux", agents="control"),
     Row("caml_scratch", "CAML, trunks from scratch", "caml_scratch"),
     Row("caml_scratch_teacher", "CAML from scratch, teacher", "caml_scratch", "teacher.pt"),
+    Row("caml_scratch_ground", "CAML from scratch, ground robot alone", "caml_scratch", agents=["ground"]),
     Row("caml_scratch_control", "CAML from scratch, drone from another frame", "caml_scratch", agents="control"),
+    Row("caml_scratch_aux", "CAML from scratch + aux", "caml_scratch_aux"),
+    Row("caml_scratch_aux_teacher", "CAML from scratch + aux, teacher", "caml_scratch_aux", "teacher.pt"),
+    Row("caml_scratch_aux_ground", "CAML from scratch + aux, ground robot alone", "caml_scratch_aux",
+        agents=["ground"]),
+    Row("caml_scratch_aux_control", "CAML from scratch + aux, drone from another frame", "caml_scratch_aux",
+        agents="control"),
     Row("caml_featkd", "CAML + feature-level KD", "caml_featkd"),
     Row("caml_featkd_ground", "CAML + feature KD, ground robot alone", "caml_featkd", agents=["ground"]),
     Row("caml_featkd_control", "CAML + feature KD, drone from another frame", "caml_featkd", agents="control"),
@@ -124,7 +140,7 @@ ROWS = [
 ROW = {r.id: r for r in ROWS}
 #: (teacher row, its student's CE-only twin row): the teacher − twin gap checked before the report
 GAPS = {"aml": ("aml_teacher", "fcn"), "caml": ("caml_teacher", "rgb2"), "caml_aux": ("caml_aux_teacher", "rgb2"),
-        "caml_scratch": ("caml_scratch_teacher", None),
+        "caml_scratch": ("caml_scratch_teacher", None), "caml_scratch_aux": ("caml_scratch_aux_teacher", None),
         # its CE-only twin would be a registered two-robot RGB student, which the protocol does not train
         "caml_reg": ("caml_reg_teacher", None)}
 
@@ -132,7 +148,7 @@ GAPS = {"aml": ("aml_teacher", "fcn"), "caml": ("caml_teacher", "rgb2"), "caml_a
 def active_runs(extras, only=None) -> list[str]:
     """The runs trained: the paper's and the controls', plus ``extras``; ``only`` restricts them
     (a run another reuses the teacher of is kept)."""
-    names = [name for name, r in RUNS.items() if r.extra is None or r.extra in extras]
+    names = [name for name, r in RUNS.items() if run_wanted(r, extras)]
     if only is not None:
         keep = set(only) | {RUNS[n].teacher_from for n in only if RUNS[n].teacher_from}
         names = [n for n in names if n in keep]

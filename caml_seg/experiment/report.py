@@ -23,7 +23,8 @@ DISCUSSION_MARK = "<!-- discussion: text below this line is kept when the experi
 #: (row, minus row) margins the report gives, with the paper's where it has them
 MARGINS = [("caml", "aml"), ("caml", "fcn"), ("aml", "fcn"), ("prefusion", "caml"), ("prefusion", "aml"),
            ("caml", "rgb2"), ("caml_teacher", "fcn"), ("caml", "caml_control"), ("caml_aux", "caml"),
-           ("caml_aux", "caml_aux_control"), ("caml", "caml_scratch"), ("caml_reg", "caml"),
+           ("caml_aux", "caml_aux_control"), ("caml", "caml_scratch"), ("caml_scratch_aux", "caml_scratch"),
+           ("caml_scratch_aux", "caml_scratch_aux_control"), ("caml_reg", "caml"),
            ("caml_reg", "caml_reg_control")]
 
 

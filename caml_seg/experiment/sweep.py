@@ -29,6 +29,7 @@ from caml_seg.experiment.protocol import (
     DataSpec,
     dataset_for,
     pretrain_stand_in,
+    run_wanted,
 )
 from caml_seg.experiment.protocol import run_experiment as run_level
 
@@ -67,7 +68,7 @@ def run_sweep(out: Path, levels: list[float], worlds: list[str], seeds: list[int
         pre = [dataset_for(DataSpec(w, frames, pretrain_sequences, gen_size, data_seed + PRETRAIN_SEED_OFFSET, fps),
                            progress) for w in STAND_IN_WORLDS]
         stand_in = pretrain_stand_in(out, pre, train_size, pretrain_epochs, progress)
-    only = SWEEP_RUNS + [name for name, r in RUNS.items() if r.extra in extras]
+    only = SWEEP_RUNS + [name for name, r in RUNS.items() if r.extra and run_wanted(r, extras)]
     sweep = {"sweep": "noise", "command": command, "levels": levels, "worlds": worlds, "seeds": seeds,
              "results": {}}
     for level in levels:
