@@ -19,6 +19,8 @@ examples:
   caml-seg experiment --worlds indoor --seeds 0 --extras ''       # the paper's rows only
   caml-seg experiment --worlds indoor --seeds 0 --extras reg --only caml_reg   # one extra's run alone
   caml-seg experiment --sweep noise=0,1,2,3 --seeds 0,1 --out runs/sweep   # CAML against ground degradation
+  caml-seg experiment --sweep noise=0,1,2,3 --seeds 0,1 --worlds indoor --out runs/sweep-indoor  # a world per process,
+  caml-seg experiment --report-from runs/sweep-indoor/sweep.json runs/sweep-outdoor/sweep.json  # then merged
   caml-seg experiment --seeds 0,1,2 --preset paper --gen-size 224 --frames 60   # GPU
 """
 
