@@ -303,7 +303,7 @@ def test_one_frame_per_task_writes_the_same(imported, tmp_path, monkeypatch):
     from caml_seg.coped import frames
 
     out, _, root = imported
-    monkeypatch.setattr(frames, "CHUNK", 1)  # the fixture's 6 frames went as tasks of 4 and 2
+    monkeypatch.setattr(frames, "CHUNK", 1)  # the fixture's 6 frames went as one task
     big = tmp_path / "big"
     assert run_import(root / "bags", big, "--labels", str(root / "labels"), "--aerial-to-ground", "1,2,3,0,0,0,1",
                       "--workers", "2") == 0

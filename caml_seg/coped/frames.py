@@ -36,8 +36,12 @@ from caml_seg.errors import DataError
 if TYPE_CHECKING:
     from caml_seg.coped.options import ImportOptions, ImportReport
 
-#: frames per task handed to a worker process (fewer round trips; results still come in order).
-CHUNK = 4
+#: frames per task handed to a worker process (results still come in order). 16 frames (about 8 MB
+#: of messages at 640x480) rather than 4: fewer round trips through the executor, and each worker's
+#: receive buffer then raises glibc's dynamic mmap threshold above the decoded images' size, so a
+#: frame's image memory is reused instead of faulted in afresh (children's page faults per frame
+#: 290 → 16, docs/coped.md "Before and after").
+CHUNK = 16
 #: medians of indoor/outdoor RealSense depth in millimetres fall well inside this range; outside it the
 #: depth is probably in other units (CoPeD does not document them; mm is the RealSense default).
 PLAUSIBLE_MEDIAN_MM = (150.0, 20_000.0)
