@@ -346,6 +346,9 @@ def test_corrupt_messages_are_counted_skips(tmp_path, capsys, workers):
     # 7: colour truncated, 3: depth CRC fails -> dropped; 1: aerial garbage -> wanda alone
     assert [f["index"] for f in frames] == [0, 1, 4, 5]
     assert "race1" not in frames[1]["agents"]
+    for kind in ("rgb", "depth"):  # nothing of a dropped frame is written
+        assert sorted(p.stem for p in (tmp_path / "ds" / "NYUARPL" / "wanda" / kind).glob("*.png")) == \
+            ["000000", "000001", "000004", "000005"]
     assert "corrupt colour image" in out.out and "corrupt depth image" in out.out
     assert "corrupt race1 image" in out.out
     assert check_dataset(tmp_path / "ds") == []
