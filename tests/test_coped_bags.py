@@ -303,7 +303,7 @@ def test_one_frame_per_task_writes_the_same(imported, tmp_path, monkeypatch):
     from caml_seg.coped import frames
 
     out, _, root = imported
-    monkeypatch.setattr(frames, "CHUNK", 1)  # the fixture's 6 frames went as tasks of 4 and 2
+    monkeypatch.setattr(frames, "CHUNK", 1)  # the fixture's 6 frames went as one task
     big = tmp_path / "big"
     assert run_import(root / "bags", big, "--labels", str(root / "labels"), "--aerial-to-ground", "1,2,3,0,0,0,1",
                       "--workers", "2") == 0
@@ -346,6 +346,9 @@ def test_corrupt_messages_are_counted_skips(tmp_path, capsys, workers):
     # 7: colour truncated, 3: depth CRC fails -> dropped; 1: aerial garbage -> wanda alone
     assert [f["index"] for f in frames] == [0, 1, 4, 5]
     assert "race1" not in frames[1]["agents"]
+    for kind in ("rgb", "depth"):  # nothing of a dropped frame is written
+        assert sorted(p.stem for p in (tmp_path / "ds" / "NYUARPL" / "wanda" / kind).glob("*.png")) == \
+            ["000000", "000001", "000004", "000005"]
     assert "corrupt colour image" in out.out and "corrupt depth image" in out.out
     assert "corrupt race1 image" in out.out
     assert check_dataset(tmp_path / "ds") == []
