@@ -110,6 +110,7 @@ def test_report_from_experiments_run_apart_merges_their_worlds(tmp_path):
 
     a, b = fake_results(), fake_results()
     b["worlds"] = {"outdoor": b["worlds"]["indoor"]}
+    a["command"], b["command"] = "caml-seg experiment --worlds indoor", "caml-seg experiment --worlds outdoor"
     for row in b["worlds"]["outdoor"]["rows"].values():
         for r in row:
             r["miou"] += 0.2
@@ -121,6 +122,8 @@ def test_report_from_experiments_run_apart_merges_their_worlds(tmp_path):
     k = IDS.index("caml")
     assert f"| CAML | {100 * (0.45 + k / 100):.1f} ± 7.1 | {100 * (0.65 + k / 100):.1f} ± 7.1 | 60.1 / 66.8 |" \
         in report.read_text()
+    # the report names the command of each part
+    assert "Command: `caml-seg experiment --worlds indoor ; caml-seg experiment --worlds outdoor`" in report.read_text()
     with pytest.raises(DataError, match="already in another") as err:
         merge_results([tmp_path / "a.json", tmp_path / "a.json"])
     assert "a.json" in str(err.value)

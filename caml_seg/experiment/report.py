@@ -275,6 +275,8 @@ def merge_loaded(items: list[tuple[Path, dict]]) -> dict:
             raise DataError(path, f"holds world(s) {sorted(clash)} already in another of the files")
         merged["worlds"].update(res["worlds"])
         merged["seeds"] = sorted(set(merged["seeds"]) | set(res["seeds"]))
+        if res.get("command") and res["command"] not in (merged.get("command") or "").split(" ; "):
+            merged["command"] = " ; ".join(c for c in (merged.get("command"), res["command"]) if c)
         if "elapsed_s" in merged or "elapsed_s" in res:
             merged["elapsed_s"] = max(merged.get("elapsed_s") or 0, res.get("elapsed_s") or 0) or None
     return merged
