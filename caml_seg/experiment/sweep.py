@@ -172,6 +172,8 @@ def write_sweep_plot(sweep: dict, path: Path) -> Path:
             bottom.errorbar([lv for lv, _ in here], [100 * x[0] for x in ms], yerr=[0 if math.isnan(x[1]) else 100 * x[1] for x in ms],
                             marker="o", capsize=3, label=f"{ROW[a].label} − {ROW[b].label}")
         bottom.axhline(0, color="grey", lw=0.8)
+        for ax in (top, bottom):  # severities are whole levels: no ticks between them
+            ax.set_xticks([lv for lv, _ in here])
         bottom.set_xlabel("ground sensor noise severity (caml-seg generate --noise)")
         bottom.set_ylabel("margin (mIoU points)")
         bottom.legend(fontsize=7)
