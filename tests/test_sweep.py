@@ -14,9 +14,17 @@ from caml_seg.experiment.sweep import SWEEP_BEGIN, SWEEP_END, parse_sweep
 
 def test_sweep_levels_are_parsed_and_bad_ones_refused():
     assert parse_sweep("noise=3,0,1") == ("noise", [0.0, 1.0, 3.0])
-    for bad in ("noise=1", "noise=1,1", "blur=0,1", "noise=a,b", "noise=-1,0"):
+    for bad in ("noise=1", "noise=1,1", "blur=0,1", "noise=a,b", "noise=-1,0", "noise=0,4", "noise=nan,1",
+                "noise=0,inf"):
         with pytest.raises(UsageError):
             parse_sweep(bad)
+
+
+@pytest.mark.parametrize("extra", [["--sweep", "noise=0,1", "--noise", "2"], ["--noise", "4"], ["--noise", "nan"]])
+def test_a_severity_outside_the_sweep_or_the_scale_is_refused_before_any_work(tmp_path, monkeypatch, extra):
+    monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
+    assert main(["experiment", *extra, "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "r.md")]) == 2
+    assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists() and not (tmp_path / "r.md").exists()
 
 
 def test_a_tiny_sweep_end_to_end(tmp_path, monkeypatch):
@@ -51,9 +59,28 @@ def test_a_tiny_sweep_end_to_end(tmp_path, monkeypatch):
     assert cells[3] == f"{100 * res['caml'][0]['miou']:.1f}"
     assert cells[7] == f"{100 * (res['caml'][0]['miou'] - res['aml'][0]['miou']):+.1f}"
     assert (tmp_path / "results_sweep.png").stat().st_size > 10_000
-    # a rerun resumes (nothing to train) and replaces the section rather than adding one
+    # a rerun resumes (nothing to train: no checkpoint or training log is touched) and replaces the
+    # section rather than adding one
+    written = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.suffix in (".pt", ".jsonl")}
+    assert len(written) > 10
     assert main(args) == 0
+    assert {p: p.stat().st_mtime_ns for p in written} == written
     assert report.read_text().count(SWEEP_BEGIN) == 1
+    # a sweep stopped while it reruns level 0 still has level 2 in its sweep.json
+    import caml_seg.experiment.sweep as sweep_module
+
+    real = sweep_module.run_level
+
+    def stopped_at_level_2(level_out, *a, noise, **kw):
+        if noise == 2.0:
+            raise KeyboardInterrupt
+        return real(level_out, *a, noise=noise, **kw)
+
+    monkeypatch.setattr(sweep_module, "run_level", stopped_at_level_2)
+    before = json.loads((out / "sweep.json").read_text())
+    assert main(args) != 0  # the CLI reports the interruption and exits non-zero
+    after = json.loads((out / "sweep.json").read_text())
+    assert list(after["results"]) == ["0", "2"] and after["results"]["2"] == before["results"]["2"]
 
 
 def _fake_sweep(world: str, levels: dict[str, float]) -> dict:
@@ -104,3 +131,35 @@ def test_report_from_sweeps_run_apart_merges_their_worlds(tmp_path):
     assert main(["experiment", "--report-from", str(tmp_path / "in.json"), str(tmp_path / "exp.json"),
                  "--results", str(report)]) != 0
     assert report.read_text() == before  # nothing written
+
+
+def test_experiments_side_by_side_generate_a_shared_dataset_once(tmp_path, monkeypatch):
+    """Two per-world sweeps in parallel share the stand-in's datasets: the second waits for the
+    first's generation instead of writing the same files at the same time."""
+    import threading
+    import time
+
+    import sim_worlds
+    from caml_seg.experiment.protocol import DataSpec, dataset_for
+
+    monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
+    busy, calls, overlaps = [0], [], []
+
+    def slow_generate(out, **kw):
+        busy[0] += 1
+        overlaps.append(busy[0])
+        calls.append(out)
+        time.sleep(0.3)
+        out.mkdir(parents=True)
+        busy[0] -= 1
+
+    monkeypatch.setattr(sim_worlds, "generate", slow_generate)
+    spec = DataSpec("indoor", 4, 2, 64, 2000)
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(dataset_for(spec, False))) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and max(overlaps) == 1 and got[0] == got[1] == calls[0]
+    assert (got[0] / ".complete").exists()

@@ -6,7 +6,7 @@ import argparse
 
 EPILOG = """\
 For each seed and world it trains FCN, AML, CAML, Pre-fusion CAML and a two-robot RGB student
-without distillation (plus the --extras rows), evaluates each on the validation worlds and on
+without distillation (plus the --extras rows; --sweep: all but Pre-fusion, at each level), evaluates each on the validation worlds and on
 held-out test worlds (plus the teachers, the two-robot students with the ground robot alone and
 with the drone's view from another frame), checks that each teacher beats its student's CE-only
 twin, and writes a results table in the paper's form, margins, per-class tables and plots.
@@ -41,8 +41,9 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, metavar="F", default=1.0,
                    help="frame rate of the generated tours: lower = more varied frames (default: %(default)s)")
     p.add_argument("--gen-size", type=int, metavar="S", default=96, help="rendered image side (default: %(default)s)")
-    p.add_argument("--noise", type=float, metavar="SEVERITY", default=1.0,
-                   help="ground-robot sensor noise severity of the training and test worlds (default: %(default)s)")
+    p.add_argument("--noise", type=float, metavar="SEVERITY", default=None,
+                   help="ground-robot sensor degradation severity 0-3 of the training, validation and test worlds "
+                        "(caml-seg generate --noise; default: 1; not with --sweep)")
     p.add_argument("--data-seed", type=int, metavar="K", default=0, help="seed of the generated worlds (default: 0)")
     p.add_argument("--test-sequences", type=int, metavar="M", default=8,
                    help="sequences of held-out test worlds (data seed + 1000) every row is also evaluated on; "
@@ -58,12 +59,13 @@ def register(sub) -> argparse.ArgumentParser:
                    help="train and report only these runs (of fcn, aml, caml, prefusion, rgb2 and the --extras "
                         "runs, e.g. caml_reg) and the runs whose teacher they reuse (default: all)")
     p.add_argument("--sweep", metavar="noise=S[,S...]", default=None,
-                   help="run the protocol at each ground-sensor degradation severity (FCN, AML, CAML, two-robot "
-                        "RGB and their controls) and write its section of the results file, e.g. noise=0,1,2,3")
-    p.add_argument("--report-from", nargs="+", metavar="RESULTS_JSON", default=None,
+                   help="run the protocol at each of two or more ground-sensor degradation severities (0-3; "
+                        "FCN, AML, CAML, two-robot RGB and their controls; a level per folder OUT/noise<S>, all of "
+                        "them in OUT/sweep.json) and write its section of the results file, e.g. noise=0,1,2,3")
+    p.add_argument("--report-from", nargs="+", metavar="JSON", default=None,
                    help="train nothing: write the report (--results) from experiments' results.json files, or the "
                         "sweep's section from sweeps' sweep.json files, e.g. one per world run in parallel (also "
-                        "partial ones, while they run)")
+                        "while they run: the seeds and levels finished so far); give key=value overrides before it")
     p.add_argument("--preset", choices=PRESETS, default="default", help="training preset: default (CPU-sized) or paper (224², 200 epochs; GPU)")
     p.add_argument("--out", metavar="DIR", default="runs/experiment", help="folder for all runs (default: runs/experiment)")
     p.add_argument("--results", metavar="FILE", default="docs/results.md", help="markdown report (default: docs/results.md)")

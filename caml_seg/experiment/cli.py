@@ -19,6 +19,7 @@ from caml_seg.experiment.report import (
     write_plots,
     write_report,
 )
+from sim_worlds.degrade import MAX_LEVEL
 
 
 def _csv(value: str, what: str, cast=str) -> list:
@@ -79,8 +80,13 @@ def main_cli(args) -> int:
     for name in ("test_sequences", "pretrain_sequences"):
         if getattr(args, name) < 0:
             raise UsageError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(args, name)}")
-    if args.fps <= 0 or args.noise < 0 or args.pretrain_epochs < 1:
-        raise UsageError("--fps must be positive, --noise non-negative and --pretrain-epochs at least 1")
+    if args.noise is not None and sweep:
+        raise UsageError("--noise sets the one severity of an experiment; --sweep noise=... sets each level's")
+    noise = 1.0 if args.noise is None else args.noise
+    if not 0.0 <= noise <= MAX_LEVEL:  # also refuses nan
+        raise UsageError(f"--noise {noise:g} is outside 0..{MAX_LEVEL:g} (caml-seg generate --noise)")
+    if args.fps <= 0 or args.pretrain_epochs < 1:
+        raise UsageError("--fps must be positive and --pretrain-epochs at least 1")
     from caml_seg.train import resolve_config
 
     size = resolve_config(args.preset, None, {"variant": "fcn"}, list(args.overrides)).data.size
@@ -102,7 +108,7 @@ def main_cli(args) -> int:
         return 0
     results = run_experiment(Path(args.out), worlds, seeds, args.frames, args.sequences, args.gen_size,
                              args.preset, list(args.overrides), data_seed=args.data_seed, progress=not args.quiet,
-                             test_sequences=args.test_sequences, fps=args.fps, noise=args.noise, extras=extras,
+                             test_sequences=args.test_sequences, fps=args.fps, noise=noise, extras=extras,
                              pretrain_sequences=args.pretrain_sequences, pretrain_epochs=args.pretrain_epochs,
                              train_size=size, only=only, command=command)
     report = Path(args.results)

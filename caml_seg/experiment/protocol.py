@@ -45,6 +45,7 @@ interrupted experiment picks up where it stopped.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import sys
 import time
@@ -186,11 +187,18 @@ def dataset_for(spec: DataSpec, progress: bool) -> Path:
 
     out = data_home() / spec.name()
     marker = out / ".complete"
-    if not marker.exists():
-        sim_worlds.generate(out, world=spec.world, frames=spec.frames, size=spec.size, seed=spec.seed,
-                            sequences=spec.sequences, workers=2, progress=progress, fps=spec.fps,
-                            noise={"severity": spec.noise})
-        write_bytes_atomic(marker, b"done\n")
+    if marker.exists():
+        return out
+    # experiments run side by side (one per world) share the stand-in's datasets: one generates, the
+    # other waits for it, instead of both writing the same files
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f".{out.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not marker.exists():
+            sim_worlds.generate(out, world=spec.world, frames=spec.frames, size=spec.size, seed=spec.seed,
+                                sequences=spec.sequences, workers=2, progress=progress, fps=spec.fps,
+                                noise={"severity": spec.noise})
+            write_bytes_atomic(marker, b"done\n")
     return out
 
 

@@ -32,6 +32,7 @@ from caml_seg.experiment.protocol import (
     run_wanted,
 )
 from caml_seg.experiment.protocol import run_experiment as run_level
+from sim_worlds.degrade import MAX_LEVEL
 
 #: the runs of every level (the extras asked for are added)
 SWEEP_RUNS = ["fcn", "aml", "caml", "rgb2"]
@@ -51,8 +52,11 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
         levels = [float(v) for v in values.split(",") if v.strip()]
     except ValueError:
         raise UsageError(f"--sweep noise=... must list numbers, got {values!r}") from None
-    if len(levels) < 2 or len(set(levels)) != len(levels) or min(levels) < 0:
-        raise UsageError(f"--sweep needs at least two distinct non-negative severities, got {values!r}")
+    if len(levels) < 2 or len(set(levels)) != len(levels):
+        raise UsageError(f"--sweep needs at least two distinct severities, got {values!r}")
+    if not all(0.0 <= lv <= MAX_LEVEL for lv in levels):  # also refuses nan and inf
+        raise UsageError(f"--sweep noise=... severities run from 0 to {MAX_LEVEL:g} "
+                         f"(caml-seg generate --noise), got {values!r}")
     return key.strip(), sorted(levels)
 
 
@@ -71,15 +75,33 @@ def run_sweep(out: Path, levels: list[float], worlds: list[str], seeds: list[int
     only = SWEEP_RUNS + [name for name, r in RUNS.items() if r.extra and run_wanted(r, extras)]
     sweep = {"sweep": "noise", "command": command, "levels": levels, "worlds": worlds, "seeds": seeds,
              "results": {}}
+    done = _earlier_levels(out / "sweep.json", worlds, levels)  # a resumed sweep keeps what it had finished
     for level in levels:
         if progress:
             print(f"\n##### ground sensor degradation: noise severity {level:g} #####", flush=True)
         res = run_level(out / f"noise{level:g}", worlds, seeds, frames, sequences, gen_size, preset, overrides,
                         data_seed=data_seed, progress=progress, test_sequences=test_sequences, fps=fps, noise=level,
-                        extras=extras, only=only, stand_in=stand_in, train_size=train_size)
-        sweep["results"][f"{level:g}"] = res
+                        extras=extras, only=only, stand_in=stand_in, train_size=train_size,
+                        pretrain_sequences=pretrain_sequences, pretrain_epochs=pretrain_epochs, command=command)
+        done[f"{level:g}"] = res
+        sweep["results"] = {f"{lv:g}": done[f"{lv:g}"] for lv in levels if f"{lv:g}" in done}
         write_bytes_atomic(out / "sweep.json", (json.dumps(json_safe(sweep), indent=1) + "\n").encode())
     return sweep
+
+
+def _earlier_levels(path: Path, worlds: list[str], levels: list[float]) -> dict:
+    """The levels of this sweep that an earlier, stopped run of it wrote to ``path`` (until they are
+    rerun, a report from ``path`` still shows them)."""
+    if not path.exists():
+        return {}
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return {}  # written atomically, so only a file not made by a sweep; it is replaced
+    if old.get("sweep") != "noise" or old.get("worlds") != worlds or not isinstance(old.get("results"), dict):
+        return {}
+    wanted = {f"{lv:g}" for lv in levels}
+    return {k: v for k, v in old["results"].items() if k in wanted}
 
 
 def merge_sweeps(paths) -> dict:
@@ -122,10 +144,11 @@ def sweep_lines(sweep: dict, plot: str | None, command: str) -> list[str]:
     split = main_split(first)
     where = "held-out test worlds" if split == "test" else "validation worlds"
     seeds = sweep["seeds"]
-    lines += [f"mIoU (%) on the {where} of each severity (trained, validated and tested at that severity; the "
-              f"drone's camera unchanged), mean ± std over seeds {seeds}; margins are per-seed differences. "
-              f"*wrong frame* = the CAML student with the drone's view from another frame: a student that uses "
-              f"the drone loses there.", ""]
+    lines += [f"mIoU (%) on the {where} of each severity (trained, validated and tested at that severity, every "
+              f"trunk initialised from the same ImageNet stand-in, pretrained at the default severity; the "
+              f"drone's camera unchanged), mean ± sample std over seeds {seeds}; margins are per-seed differences. "
+              f"*Drone from another frame* = the CAML student given the drone's view of another frame: a student "
+              f"that uses the drone loses there.", ""]
     for world in sweep["worlds"]:
         heads = [ROW[c].label for c in COLUMNS] + [f"{ROW[a].label} − {ROW[b].label}" for a, b in MARGINS]
         lines += [f"### {world}", "", "| severity | " + " | ".join(heads) + " |", "|---:|" + "---:|" * len(heads)]
