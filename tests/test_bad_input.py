@@ -425,6 +425,7 @@ ALLOWED_WRITES = {
     ("caml_seg/evaluate.py", "write_json_atomic"): "a temporary file, then a rename",
     ("caml_seg/experiment/report.py", "_savefig_atomic"): "into memory, then write_bytes_atomic",
     ("caml_seg/pretrain.py", "pretrain"): "torch.save into memory, then write_bytes_atomic",
+    ("caml_seg/experiment/protocol.py", "dataset_for"): "opens an empty lock file to flock it; writes nothing",
 }
 
 
