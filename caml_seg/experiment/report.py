@@ -117,7 +117,10 @@ def write_plots(results: dict, folder: Path) -> list[Path]:
         ax.set_title(f"{w}: student val mIoU per epoch (seed {results['seeds'][0]})")
         ax.set_xlabel("epoch")
         ax.set_ylabel("mIoU (%)")
-        ax.legend(fontsize=8)
+        if ax.lines:
+            ax.legend(fontsize=8)
+        else:  # a results file without per-epoch metrics (e.g. written by hand)
+            ax.text(0.5, 0.5, "no per-epoch metrics recorded", ha="center", va="center", transform=ax.transAxes)
     fig.tight_layout()
     curves = folder / "results_curves.png"
     _savefig_atomic(fig, curves)
