@@ -20,7 +20,9 @@ def test_sweep_levels_are_parsed_and_bad_ones_refused():
             parse_sweep(bad)
 
 
-@pytest.mark.parametrize("extra", [["--sweep", "noise=0,1", "--noise", "2"], ["--noise", "4"], ["--noise", "nan"]])
+@pytest.mark.parametrize("extra", [["--sweep", "noise=0,1", "--noise", "2"], ["--noise", "4"], ["--noise", "nan"],
+                                   ["--degrade", "fog:1"], ["--degrade", "haze:5"], ["--degrade", "haze:nan"],
+                                   ["--degrade", ","]])
 def test_a_severity_outside_the_sweep_or_the_scale_is_refused_before_any_work(tmp_path, monkeypatch, extra):
     monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
     assert main(["experiment", *extra, "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "r.md")]) == 2
@@ -163,3 +165,65 @@ def test_experiments_side_by_side_generate_a_shared_dataset_once(tmp_path, monke
         t.join()
     assert len(calls) == 1 and max(overlaps) == 1 and got[0] == got[1] == calls[0]
     assert (got[0] / ".complete").exists()
+
+
+def test_a_sweep_with_haze_held_off_degrades_by_darkness_alone(tmp_path, monkeypatch):
+    """``--degrade haze:0``: every level's worlds are generated with haze off and darkness at the
+    severity; the sweep has its own section and plot, and the joint sweep's section is kept."""
+    from caml_seg.errors import DataError
+    from caml_seg.experiment.sweep import merge_sweeps, section_marks
+
+    monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
+    out, report = tmp_path / "runs", tmp_path / "results.md"
+    report.write_text("# Results\n\n" + SWEEP_BEGIN + "\njoint sweep kept\n" + SWEEP_END + "\n")
+    args = ["experiment", "--sweep", "noise=1,3", "--degrade", "haze:0", "--worlds", "indoor", "--seeds", "0",
+            "--frames", "3", "--sequences", "2", "--test-sequences", "1", "--gen-size", "64",
+            "--pretrain-sequences", "0", "--out", str(out), "--results", str(report), "--quiet",
+            "epochs=1", "size=64", "batch_size=4", "progress=false", "encoder=tiny"]
+    assert main(args) == 0
+    sweep = json.loads((out / "sweep.json").read_text())
+    assert sweep["degrade"] == {"haze": 0.0}
+    # the generator's record of what it applied, per level: haze off at 3, darkness at the severity;
+    # at level 1 both are off anyway, so that level shares the plain dataset (no "-haze0" in its name)
+    want = {"1": {"dark": 1.0, "haze": 1.0}, "3": {"dark": 3.0, "haze": 0.0}}
+    for level, res in sweep["results"].items():
+        world = res["worlds"]["indoor"]
+        for data in (world["data"], world["test"]["data"]):
+            name = data.rsplit("/", 1)[-1]
+            assert ("-haze0" in name) == (level == "3")
+            meta = json.loads((tmp_path / "data" / name / "dataset.json").read_text())["meta"]
+            assert meta["noise"]["severity"] == float(level) and meta["noise"]["levels"] == want[level]
+    text = report.read_text()
+    begin, end = section_marks({"haze": 0.0})
+    assert "joint sweep kept" in text and text.count(SWEEP_BEGIN) == 1
+    section = text.split(begin)[1].split(end)[0]
+    assert "haze held at level 0" in section and "`--degrade haze:0`" in section
+    assert (tmp_path / "results_sweep-haze0.png").exists() and not (tmp_path / "results_sweep.png").exists()
+    # the same --out without --degrade is another sweep: refused before any work, nothing written
+    before = (out / "sweep.json").read_bytes()
+    plain = [a for a in args if a not in ("--degrade", "haze:0")]
+    assert main(plain) == 2
+    assert (out / "sweep.json").read_bytes() == before
+    # and it does not merge with a joint sweep
+    (tmp_path / "joint.json").write_text(json.dumps(_fake_sweep("outdoor", {"1": 0.5, "3": 0.3})))
+    with pytest.raises(DataError, match="do not merge") as err:
+        merge_sweeps([out / "sweep.json", tmp_path / "joint.json"])
+    assert "joint.json" in str(err.value)
+
+
+def test_a_run_folder_on_other_data_is_not_reused(tmp_path):
+    """An experiment rerun into the same --out with another severity would otherwise skip the
+    finished runs (their eval.json) and report models trained on the other data."""
+    from caml_seg.experiment.protocol import train_run
+
+    run = tmp_path / "runs" / "indoor" / "seed0" / "fcn"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("data:\n  path: /old/home/exp-indoor-f15x20-fps1-n1-s96-seed0-g3\n")
+    (run / "eval.json").write_text("{}")
+    # the same dataset, moved to another data home: the finished run is reused
+    same = tmp_path / "data" / "exp-indoor-f15x20-fps1-n1-s96-seed0-g3"
+    assert train_run("fcn", same, run, 0, [], "default", None, None) == run
+    with pytest.raises(UsageError, match="another --out") as err:
+        train_run("fcn", tmp_path / "data" / "exp-indoor-f15x20-fps1-n2-s96-seed0-g3", run, 0, [], "default",
+                  None, None)
+    assert str(run) in str(err.value) and "n2" in str(err.value)

@@ -21,6 +21,7 @@ examples:
   caml-seg experiment --sweep noise=0,1,2,3 --seeds 0,1 --out runs/sweep   # CAML against ground degradation
   caml-seg experiment --sweep noise=0,1,2,3 --seeds 0,1 --worlds indoor --out runs/sweep-indoor  # a world per process,
   caml-seg experiment --report-from runs/sweep-indoor/sweep.json runs/sweep-outdoor/sweep.json  # then merged
+  caml-seg experiment --sweep noise=1,2,3 --degrade haze:0 --seeds 0,1 --out runs/sweep-dark  # darkness alone
   caml-seg experiment --seeds 0,1,2 --preset paper --gen-size 224 --frames 60   # GPU
 """
 
@@ -44,6 +45,10 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, metavar="SEVERITY", default=None,
                    help="ground-robot sensor degradation severity 0-3 of the training, validation and test worlds "
                         "(caml-seg generate --noise; default: 1; not with --sweep)")
+    p.add_argument("--degrade", metavar="FACTOR:LEVEL[,...]", default=None,
+                   help="hold degradation factors (dark, haze) at their own levels 0-3 in the training, validation "
+                        "and test worlds, whatever the severity (caml-seg generate --degrade), e.g. with --sweep: "
+                        "haze:0 degrades by darkness alone, dark:0 by haze alone (default: none)")
     p.add_argument("--data-seed", type=int, metavar="K", default=0, help="seed of the generated worlds (default: 0)")
     p.add_argument("--test-sequences", type=int, metavar="M", default=8,
                    help="sequences of held-out test worlds (data seed + 1000) every row is also evaluated on; "

@@ -85,6 +85,16 @@ def main_cli(args) -> int:
     noise = 1.0 if args.noise is None else args.noise
     if not 0.0 <= noise <= MAX_LEVEL:  # also refuses nan
         raise UsageError(f"--noise {noise:g} is outside 0..{MAX_LEVEL:g} (caml-seg generate --noise)")
+    degrade = {}
+    if args.degrade is not None:
+        from sim_worlds.noise import parse_degrade
+
+        try:
+            degrade = parse_degrade(args.degrade)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        if not degrade or not all(0.0 <= v <= MAX_LEVEL for v in degrade.values()):  # also refuses nan
+            raise UsageError(f"--degrade {args.degrade!r}: give FACTOR:LEVEL pairs with levels 0..{MAX_LEVEL:g}")
     if args.fps <= 0 or args.pretrain_epochs < 1:
         raise UsageError("--fps must be positive and --pretrain-epochs at least 1")
     from caml_seg.train import resolve_config
@@ -102,7 +112,7 @@ def main_cli(args) -> int:
                          args.preset, list(args.overrides), data_seed=args.data_seed, progress=not args.quiet,
                          test_sequences=args.test_sequences, fps=args.fps, extras=extras,
                          pretrain_sequences=args.pretrain_sequences, pretrain_epochs=args.pretrain_epochs,
-                         train_size=size, command=command)
+                         train_size=size, command=command, degrade=degrade)
         write_sweep_section(done, Path(args.results), command)
         print(f"wrote the sweep's section of {args.results} and {Path(args.out) / 'sweep.json'}")
         return 0
@@ -110,7 +120,7 @@ def main_cli(args) -> int:
                              args.preset, list(args.overrides), data_seed=args.data_seed, progress=not args.quiet,
                              test_sequences=args.test_sequences, fps=args.fps, noise=noise, extras=extras,
                              pretrain_sequences=args.pretrain_sequences, pretrain_epochs=args.pretrain_epochs,
-                             train_size=size, only=only, command=command)
+                             train_size=size, only=only, command=command, degrade=degrade)
     report = Path(args.results)
     write_plots(results, report.parent)
     write_report(results, report, command)

@@ -172,12 +172,24 @@ class DataSpec:
     seed: int
     fps: float = 1.0
     noise: float = 1.0
+    #: ``(factor, level)`` pairs set apart from the severity (``--degrade``), only those that change
+    #: the images (:func:`effective_degrade`)
+    degrade: tuple = ()
 
     def name(self) -> str:
         from sim_worlds import GENERATOR_VERSION
 
-        return (f"exp-{self.world}-f{self.frames}x{self.sequences}-fps{self.fps:g}-n{self.noise:g}-s{self.size}"
-                f"-seed{self.seed}-g{GENERATOR_VERSION}")
+        held = "".join(f"-{k}{v:g}" for k, v in self.degrade)
+        return (f"exp-{self.world}-f{self.frames}x{self.sequences}-fps{self.fps:g}-n{self.noise:g}{held}"
+                f"-s{self.size}-seed{self.seed}-g{GENERATOR_VERSION}")
+
+
+def effective_degrade(severity: float, degrade: dict | None) -> tuple:
+    """The ``--degrade`` factors that change a dataset of ``severity``: a factor set to the level it
+    has anyway, or with both levels at most 1 (where every factor is off, :mod:`sim_worlds.degrade`),
+    makes the same images, so the dataset is shared with the plain one."""
+    return tuple(sorted((k, float(v)) for k, v in (degrade or {}).items()
+                        if float(v) != severity and max(float(v), severity) > 1.0))
 
 
 def dataset_for(spec: DataSpec, progress: bool) -> Path:
@@ -197,7 +209,7 @@ def dataset_for(spec: DataSpec, progress: bool) -> Path:
         if not marker.exists():
             sim_worlds.generate(out, world=spec.world, frames=spec.frames, size=spec.size, seed=spec.seed,
                                 sequences=spec.sequences, workers=2, progress=progress, fps=spec.fps,
-                                noise={"severity": spec.noise})
+                                noise={"severity": spec.noise, "levels": dict(spec.degrade)})
             write_bytes_atomic(marker, b"done\n")
     return out
 
@@ -224,6 +236,7 @@ def train_run(name: str, data: Path, run_dir: Path, seed: int, overrides: list[s
               teacher: Path | None, stand_in: Path | None) -> Path:
     from caml_seg.train import resolve_config, train
 
+    _check_same_data(run_dir, data)
     if (run_dir / "eval.json").exists():
         return run_dir
     spec = RUNS[name]
@@ -236,6 +249,23 @@ def train_run(name: str, data: Path, run_dir: Path, seed: int, overrides: list[s
     resume = run_dir.exists() and (run_dir / "config.yaml").exists()
     train(cfg, resume=resume)
     return run_dir
+
+
+def _check_same_data(run_dir: Path, data: Path) -> None:
+    """A run folder that holds a run on other data is not resumed or reused: its folder name is the
+    same for any ``--noise``, ``--degrade`` or data setting (the dataset's name says them all)."""
+    import yaml
+
+    from caml_seg.errors import UsageError
+
+    try:
+        trained_on = (yaml.safe_load((run_dir / "config.yaml").read_text()) or {})["data"]["path"]
+    except (OSError, KeyError, TypeError, yaml.YAMLError):
+        return  # a run not started yet (or not by the experiment): nothing to mix up
+    if trained_on and Path(trained_on).name != Path(data).name:
+        raise UsageError(f"{run_dir} holds a run on {Path(trained_on).name}, but this experiment's data is "
+                         f"{Path(data).name} (another --noise, --degrade or data setting with the same --out): "
+                         f"give it another --out")
 
 
 def evaluate_row(run_dir: Path, ckpt: str, data: Path, agents, batch_size: int, split: str = "val") -> dict:
@@ -273,14 +303,15 @@ def run_experiment(out: Path, worlds: list[str], seeds: list[int], frames: int, 
                    preset: str, overrides: list[str], data_seed: int = 0, progress: bool = True,
                    test_sequences: int = 0, fps: float = 1.0, noise: float = 1.0, extras=(),
                    pretrain_sequences: int = 0, pretrain_epochs: int = 8, train_size: int = 96,
-                   only=None, stand_in: Path | None = None, command: str = "") -> dict:
+                   only=None, stand_in: Path | None = None, command: str = "", degrade: dict | None = None) -> dict:
     """Train and evaluate everything; returns (and writes to ``out/results.json``) the raw numbers.
 
     ``test_sequences`` > 0: every row is also evaluated on all frames of that many sequences per
     world generated with data seed ``data_seed + TEST_SEED_OFFSET``; ``pretrain_sequences`` > 0:
     the ImageNet stand-in is trained first on that many sequences per world (data seed +
     ``PRETRAIN_SEED_OFFSET``) at the training size ``train_size`` (or ``stand_in`` is given); ``only``
-    restricts the runs (:func:`active_runs`)."""
+    restricts the runs (:func:`active_runs`); ``degrade`` (``{"haze": 0}``) holds degradation factors
+    at their own levels in the training, validation and test worlds (not the stand-in's)."""
     from caml_seg.metrics import json_safe, world_class_ids
 
     started = time.time()
@@ -292,10 +323,14 @@ def run_experiment(out: Path, worlds: list[str], seeds: list[int], frames: int, 
         "frames": frames, "sequences": sequences, "gen_size": gen_size, "fps": fps, "noise": noise,
         "preset": preset, "overrides": overrides, "data_seed": data_seed, "test_sequences": test_sequences,
         "extras": extras, "pretrain_sequences": pretrain_sequences, "pretrain_epochs": pretrain_epochs}}
+    if degrade:  # (absent otherwise, so that the results of earlier versions still merge with these)
+        results["settings"]["degrade"] = dict(degrade)
     batch = 16
-    data = {w: dataset_for(DataSpec(w, frames, sequences, gen_size, data_seed, fps, noise), progress) for w in worlds}
-    test = {w: dataset_for(DataSpec(w, frames, test_sequences, gen_size, data_seed + TEST_SEED_OFFSET, fps, noise),
-                           progress) for w in worlds} if test_sequences > 0 else {}
+    held = effective_degrade(noise, degrade)
+    data = {w: dataset_for(DataSpec(w, frames, sequences, gen_size, data_seed, fps, noise, held), progress)
+            for w in worlds}
+    test = {w: dataset_for(DataSpec(w, frames, test_sequences, gen_size, data_seed + TEST_SEED_OFFSET, fps, noise,
+                                    held), progress) for w in worlds} if test_sequences > 0 else {}
     if stand_in is None and pretrain_sequences > 0:
         pre = [dataset_for(DataSpec(w, frames, pretrain_sequences, gen_size, data_seed + PRETRAIN_SEED_OFFSET, fps),
                            progress) for w in STAND_IN_WORLDS]

@@ -9,8 +9,13 @@ once, on worlds of another data seed at the default severity: the stand-in is a 
 trunks, not of the ground sensor). Each level is an experiment of its own under
 ``OUT/noise<level>`` (resumable like any), and ``OUT/sweep.json`` holds them all.
 
-The report is a section of the results file between :data:`SWEEP_BEGIN` and :data:`SWEEP_END`,
-which a rerun replaces and the main experiment's report keeps (it lies below the discussion mark).
+``--degrade haze:0`` (or ``dark:0``) holds a factor at its own level at every severity, so that a
+sweep degrades one factor alone (:mod:`sim_worlds.degrade`); such a sweep is one of its own (its
+own ``--out``, its own section and plot).
+
+The report is a section of the results file between :data:`SWEEP_BEGIN` and :data:`SWEEP_END`
+(:func:`section_marks` for a sweep with ``--degrade``), which a rerun replaces and the main
+experiment's report keeps (it lies below the discussion mark).
 """
 
 from __future__ import annotations
@@ -43,6 +48,25 @@ SWEEP_BEGIN = "<!-- sweep: begin (caml-seg experiment --sweep rewrites this sect
 SWEEP_END = "<!-- sweep: end -->"
 
 
+def degrade_text(degrade: dict | None) -> str:
+    """``{"haze": 0.0}`` → ``"haze:0"`` (the ``--degrade`` form; ``""`` for none)."""
+    return ",".join(f"{k}:{v:g}" for k, v in sorted((degrade or {}).items()))
+
+
+def section_marks(degrade: dict | None) -> tuple[str, str]:
+    """The markers of a sweep's section: each ``--degrade`` setting has a section of its own."""
+    if not degrade:
+        return SWEEP_BEGIN, SWEEP_END
+    t = degrade_text(degrade)
+    return (f"<!-- sweep with {t}: begin (caml-seg experiment --sweep with --degrade {t} rewrites this section) -->",
+            f"<!-- sweep with {t}: end -->")
+
+
+def _held(degrade: dict | None) -> str:
+    """``", haze held at level 0"`` for titles and axis labels."""
+    return "".join(f", {k} held at level {v:g}" for k, v in sorted((degrade or {}).items()))
+
+
 def parse_sweep(text: str) -> tuple[str, list[float]]:
     """``"noise=0,1,2,3"`` → ``("noise", [0.0, 1.0, 2.0, 3.0])``."""
     key, sep, values = text.partition("=")
@@ -63,10 +87,13 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
 def run_sweep(out: Path, levels: list[float], worlds: list[str], seeds: list[int], frames: int, sequences: int,
               gen_size: int, preset: str, overrides: list[str], *, data_seed: int = 0, progress: bool = True,
               test_sequences: int = 0, fps: float = 1.0, extras=(), pretrain_sequences: int = 0,
-              pretrain_epochs: int = 8, train_size: int = 96, command: str = "") -> dict:
-    """Run the protocol at every severity; returns (and writes to ``out/sweep.json``) every level's results."""
+              pretrain_epochs: int = 8, train_size: int = 96, command: str = "", degrade: dict | None = None) -> dict:
+    """Run the protocol at every severity (``degrade``: factors held at their own levels); returns
+    (and writes to ``out/sweep.json``) every level's results."""
     from caml_seg.metrics import json_safe
 
+    degrade = dict(degrade or {})
+    done = _earlier_levels(out / "sweep.json", worlds, levels, degrade)  # a resumed sweep keeps what it had finished
     stand_in = None
     if pretrain_sequences > 0:
         pre = [dataset_for(DataSpec(w, frames, pretrain_sequences, gen_size, data_seed + PRETRAIN_SEED_OFFSET, fps),
@@ -74,22 +101,22 @@ def run_sweep(out: Path, levels: list[float], worlds: list[str], seeds: list[int
         stand_in = pretrain_stand_in(out, pre, train_size, pretrain_epochs, progress)
     only = SWEEP_RUNS + [name for name, r in RUNS.items() if r.extra and run_wanted(r, extras)]
     sweep = {"sweep": "noise", "command": command, "levels": levels, "worlds": worlds, "seeds": seeds,
-             "results": {}}
-    done = _earlier_levels(out / "sweep.json", worlds, levels)  # a resumed sweep keeps what it had finished
+             "degrade": degrade, "results": {}}
     for level in levels:
         if progress:
-            print(f"\n##### ground sensor degradation: noise severity {level:g} #####", flush=True)
+            print(f"\n##### ground sensor degradation: noise severity {level:g}{_held(degrade)} #####", flush=True)
         res = run_level(out / f"noise{level:g}", worlds, seeds, frames, sequences, gen_size, preset, overrides,
                         data_seed=data_seed, progress=progress, test_sequences=test_sequences, fps=fps, noise=level,
                         extras=extras, only=only, stand_in=stand_in, train_size=train_size,
-                        pretrain_sequences=pretrain_sequences, pretrain_epochs=pretrain_epochs, command=command)
+                        pretrain_sequences=pretrain_sequences, pretrain_epochs=pretrain_epochs, command=command,
+                        degrade=degrade)
         done[f"{level:g}"] = res
         sweep["results"] = {f"{lv:g}": done[f"{lv:g}"] for lv in levels if f"{lv:g}" in done}
         write_bytes_atomic(out / "sweep.json", (json.dumps(json_safe(sweep), indent=1) + "\n").encode())
     return sweep
 
 
-def _earlier_levels(path: Path, worlds: list[str], levels: list[float]) -> dict:
+def _earlier_levels(path: Path, worlds: list[str], levels: list[float], degrade: dict) -> dict:
     """The levels of this sweep that an earlier, stopped run of it wrote to ``path`` (until they are
     rerun, a report from ``path`` still shows them)."""
     if not path.exists():
@@ -100,6 +127,11 @@ def _earlier_levels(path: Path, worlds: list[str], levels: list[float]) -> dict:
         return {}  # written atomically, so only a file not made by a sweep; it is replaced
     if old.get("sweep") != "noise" or old.get("worlds") != worlds or not isinstance(old.get("results"), dict):
         return {}
+    if (old.get("degrade") or {}) != degrade:
+        from caml_seg.errors import UsageError
+
+        raise UsageError(f"{path} is a sweep with --degrade {degrade_text(old.get('degrade')) or '(none)'}, this one "
+                         f"has --degrade {degrade_text(degrade) or '(none)'}: give it another --out")
     wanted = {f"{lv:g}" for lv in levels}
     return {k: v for k, v in old["results"].items() if k in wanted}
 
@@ -116,10 +148,16 @@ def merge_sweeps(paths) -> dict:
         if sw.get("sweep") != "noise" or not isinstance(sw.get("results"), dict):
             raise DataError(path, "is not a sweep's sweep.json (no sweep / results): --report-from takes either "
                                   "experiments' results.json files or sweeps' sweep.json files")
+    degrade = loaded[0][1].get("degrade") or {}
+    for path, sw in loaded:
+        if (sw.get("degrade") or {}) != degrade:
+            raise DataError(path, f"is a sweep with --degrade {degrade_text(sw.get('degrade')) or '(none)'}, "
+                                  f"{loaded[0][0]} one with --degrade {degrade_text(degrade) or '(none)'}: "
+                                  "they do not merge")
     levels = sorted({float(k) for _, sw in loaded for k in sw["results"]})
     worlds = list(dict.fromkeys(w for _, sw in loaded for w in sw["worlds"]))
     commands = list(dict.fromkeys(sw.get("command") for _, sw in loaded if sw.get("command")))
-    merged = {"sweep": "noise", "command": " ; ".join(commands), "levels": levels, "worlds": worlds,
+    merged = {"sweep": "noise", "command": " ; ".join(commands), "levels": levels, "worlds": worlds, "degrade": degrade,
               "seeds": sorted({s for _, sw in loaded for s in sw["seeds"]}), "results": {}}
     for level in levels:
         key = f"{level:g}"
@@ -138,17 +176,23 @@ def _cell(ms: tuple[float, float], signed: bool = False) -> str:
 def sweep_lines(sweep: dict, plot: str | None, command: str) -> list[str]:
     from caml_seg.experiment.report import main_split, margin, summary
 
-    lines = [SWEEP_BEGIN, "## Where collaboration pays: CAML against the ground sensor's degradation", "",
+    degrade = sweep.get("degrade") or {}
+    begin, end = section_marks(degrade)
+    lines = [begin, f"## Where collaboration pays: CAML against the ground sensor's degradation{_held(degrade)}", "",
              f"Command: `{command}`", ""]
     first = next(iter(sweep["results"].values()))
     split = main_split(first)
     where = "held-out test worlds" if split == "test" else "validation worlds"
     seeds = sweep["seeds"]
-    lines += [f"mIoU (%) on the {where} of each severity (trained, validated and tested at that severity, every "
-              f"trunk initialised from the same ImageNet stand-in, pretrained at the default severity; the "
-              f"drone's camera unchanged), mean ± sample std over seeds {seeds}; margins are per-seed differences. "
+    init = ("every trunk initialised from the same ImageNet stand-in, pretrained at the default severity"
+            if "pretrain" in first else "every trunk from scratch")
+    lines += [f"mIoU (%) on the {where} of each severity (trained, validated and tested at that severity, {init}; "
+              f"the drone's camera unchanged), mean ± sample std over seeds {seeds}; margins are per-seed differences. "
               f"*Drone from another frame* = the CAML student given the drone's view of another frame: a student "
-              f"that uses the drone loses there.", ""]
+              f"that uses the drone loses there."
+              + (" Held at every severity: " + ", ".join(f"{k} at level {v:g}" for k, v in sorted(degrade.items()))
+                 + f" (`--degrade {degrade_text(degrade)}`), so that only the rest of the degradation grows with "
+                   "the severity." if degrade else ""), ""]
     for world in sweep["worlds"]:
         heads = [ROW[c].label for c in COLUMNS] + [f"{ROW[a].label} − {ROW[b].label}" for a, b in MARGINS]
         lines += [f"### {world}", "", "| severity | " + " | ".join(heads) + " |", "|---:|" + "---:|" * len(heads)]
@@ -162,7 +206,7 @@ def sweep_lines(sweep: dict, plot: str | None, command: str) -> list[str]:
         lines.append("")
     if plot:
         lines += [f"![mIoU and margins against severity]({plot})", ""]
-    lines.append(SWEEP_END)
+    lines.append(end)
     return lines
 
 
@@ -187,7 +231,8 @@ def write_sweep_plot(sweep: dict, path: Path) -> Path:
             m = [100 * p[1][0] for p in pts]
             e = [0 if math.isnan(p[1][1]) else 100 * p[1][1] for p in pts]
             top.errorbar([p[0] for p in pts], m, yerr=e, marker="o", capsize=3, label=ROW[c].label)
-        top.set_title(f"{world}: mIoU against ground-sensor severity")
+        held = _held(sweep.get("degrade"))
+        top.set_title(f"{world}: mIoU against ground-sensor severity" + (f"\n({held[2:]})" if held else ""))
         top.set_ylabel(f"mIoU (%), {'held-out test' if split == 'test' else 'validation'}")
         top.legend(fontsize=7)
         for a, b in MARGINS:
@@ -208,13 +253,16 @@ def write_sweep_plot(sweep: dict, path: Path) -> Path:
 
 def write_sweep_section(sweep: dict, path: Path, command: str) -> None:
     """Write the sweep's section into ``path`` (replacing an earlier one; appended if there is none)
-    and its plot next to it as ``results_sweep.png``."""
-    plot = write_sweep_plot(sweep, path.parent / "results_sweep.png")
+    and its plot next to it as ``results_sweep.png`` (``results_sweep-haze0.png`` for ``--degrade haze:0``)."""
+    degrade = sweep.get("degrade") or {}
+    tag = "".join(f"-{k}{v:g}" for k, v in sorted(degrade.items()))
+    plot = write_sweep_plot(sweep, path.parent / f"results_sweep{tag}.png")
     section = "\n".join(sweep_lines(sweep, plot.name, command)) + "\n"
     text = path.read_text() if path.exists() else "# Results on the synthetic worlds\n\n"
-    if SWEEP_BEGIN in text and SWEEP_END in text:
-        before, rest = text.split(SWEEP_BEGIN, 1)
-        after = rest.split(SWEEP_END, 1)[1].lstrip("\n")
+    begin, end = section_marks(degrade)
+    if begin in text and end in text:
+        before, rest = text.split(begin, 1)
+        after = rest.split(end, 1)[1].lstrip("\n")
         text = before + section + ("\n" + after if after else "")
     else:
         text = text.rstrip("\n") + "\n\n" + section
