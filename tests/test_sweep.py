@@ -23,9 +23,10 @@ def test_sweep_levels_are_parsed_and_bad_ones_refused():
 @pytest.mark.parametrize("extra", [["--sweep", "noise=0,1", "--noise", "2"], ["--noise", "4"], ["--noise", "nan"],
                                    ["--degrade", "fog:1"], ["--degrade", "haze:5"], ["--degrade", "haze:nan"],
                                    ["--degrade", ","]])
-def test_a_severity_outside_the_sweep_or_the_scale_is_refused_before_any_work(tmp_path, monkeypatch, extra):
+def test_a_severity_outside_the_sweep_or_the_scale_is_refused_before_any_work(tmp_path, monkeypatch, capsys, extra):
     monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
     assert main(["experiment", *extra, "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "r.md")]) == 2
+    assert extra[-2] in capsys.readouterr().err  # the message names the option at fault
     assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists() and not (tmp_path / "r.md").exists()
 
 
@@ -65,6 +66,9 @@ def test_a_tiny_sweep_end_to_end(tmp_path, monkeypatch):
     # section rather than adding one
     written = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.suffix in (".pt", ".jsonl")}
     assert len(written) > 10
+    old = json.loads((out / "sweep.json").read_text())
+    del old["degrade"]  # as written before --degrade existed: still this sweep's
+    (out / "sweep.json").write_text(json.dumps(old))
     assert main(args) == 0
     assert {p: p.stat().st_mtime_ns for p in written} == written
     assert report.read_text().count(SWEEP_BEGIN) == 1
@@ -227,3 +231,38 @@ def test_a_run_folder_on_other_data_is_not_reused(tmp_path):
         train_run("fcn", tmp_path / "data" / "exp-indoor-f15x20-fps1-n2-s96-seed0-g3", run, 0, [], "default",
                   None, None)
     assert str(run) in str(err.value) and "n2" in str(err.value)
+
+
+def test_a_held_factor_names_a_dataset_of_its_own_exactly_when_it_changes_the_images():
+    """Independent truth: the generator's effective noise model (sim_worlds.noise.NoiseConfig),
+    over a grid of severities and held levels, fractional ones included."""
+    from caml_seg.experiment.protocol import effective_degrade, normal_degrade
+    from sim_worlds.noise import NoiseConfig
+
+    grid = [0.0, 0.25, 0.5, 0.999, 1.0, 1.0001, 1.5, 2.0, 2.5, 3.0]
+    for factor in ("dark", "haze"):
+        for severity in grid:
+            for level in grid:
+                same = NoiseConfig(severity, levels={factor: level}).effective() == NoiseConfig(severity).effective()
+                assert (effective_degrade(severity, {factor: level}) == ()) == same, (factor, severity, level)
+    # every "off" level is one identity: haze:1 and haze:-0 are haze:0
+    assert normal_degrade({"haze": 1.0}) == normal_degrade({"haze": -0.0}) == {"haze": 0.0}
+    assert str(normal_degrade({"haze": -0.0})["haze"]) == "0.0"
+
+
+def test_an_experiment_into_an_out_of_other_data_is_refused_before_generating(tmp_path, monkeypatch, capsys):
+    import caml_seg.experiment.protocol as protocol
+
+    monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
+    run = tmp_path / "runs" / "indoor" / "seed0" / "fcn"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("data:\n  path: /x/exp-indoor-f3x2-fps1-n1-s64-seed0-g3\n")
+
+    def no_generation(*a, **kw):
+        raise AssertionError("generated data before refusing")
+
+    monkeypatch.setattr(protocol, "dataset_for", no_generation)
+    assert main(["experiment", "--noise", "2", "--worlds", "indoor", "--seeds", "0", "--frames", "3",
+                 "--sequences", "2", "--gen-size", "64", "--pretrain-sequences", "0", "--out", str(tmp_path / "runs"),
+                 "--results", str(tmp_path / "r.md"), "--quiet", "size=64"]) == 2
+    assert "another --out" in capsys.readouterr().err and not (tmp_path / "r.md").exists()

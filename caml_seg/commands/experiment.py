@@ -47,8 +47,9 @@ def register(sub) -> argparse.ArgumentParser:
                         "(caml-seg generate --noise; default: 1; not with --sweep)")
     p.add_argument("--degrade", metavar="FACTOR:LEVEL[,...]", default=None,
                    help="hold degradation factors (dark, haze) at their own levels 0-3 in the training, validation "
-                        "and test worlds, whatever the severity (caml-seg generate --degrade), e.g. with --sweep: "
-                        "haze:0 degrades by darkness alone, dark:0 by haze alone (default: none)")
+                        "and test worlds (not the stand-in's), whatever the severity (caml-seg generate --degrade; "
+                        "levels up to 1 are off). With --sweep, haze:0 degrades by darkness alone and dark:0 by haze "
+                        "alone above severity 1 (up to 1 the severity scales the sensor noise only; default: none)")
     p.add_argument("--data-seed", type=int, metavar="K", default=0, help="seed of the generated worlds (default: 0)")
     p.add_argument("--test-sequences", type=int, metavar="M", default=8,
                    help="sequences of held-out test worlds (data seed + 1000) every row is also evaluated on; "

@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from caml_seg.experiment.protocol import EXTRAS, active_runs, run_experiment
+from caml_seg.experiment.protocol import EXTRAS, active_runs, normal_degrade, run_experiment
 from caml_seg.experiment.report import (
     _fmt,
     load_results,
@@ -95,6 +95,7 @@ def main_cli(args) -> int:
             raise UsageError(str(exc)) from None
         if not degrade or not all(0.0 <= v <= MAX_LEVEL for v in degrade.values()):  # also refuses nan
             raise UsageError(f"--degrade {args.degrade!r}: give FACTOR:LEVEL pairs with levels 0..{MAX_LEVEL:g}")
+        degrade = normal_degrade(degrade)
     if args.fps <= 0 or args.pretrain_epochs < 1:
         raise UsageError("--fps must be positive and --pretrain-epochs at least 1")
     from caml_seg.train import resolve_config

@@ -184,12 +184,18 @@ class DataSpec:
                 f"-s{self.size}-seed{self.seed}-g{GENERATOR_VERSION}")
 
 
+def normal_degrade(degrade: dict | None) -> dict:
+    """``--degrade`` levels in one form: every level up to 1 is "off" (:mod:`sim_worlds.degrade`),
+    written 0, so that ``haze:0``, ``haze:1`` and ``haze:-0`` name the same sweep and datasets."""
+    return {k: (0.0 if float(v) <= 1.0 else float(v)) for k, v in (degrade or {}).items()}
+
+
 def effective_degrade(severity: float, degrade: dict | None) -> tuple:
     """The ``--degrade`` factors that change a dataset of ``severity``: a factor set to the level it
-    has anyway, or with both levels at most 1 (where every factor is off, :mod:`sim_worlds.degrade`),
-    makes the same images, so the dataset is shared with the plain one."""
-    return tuple(sorted((k, float(v)) for k, v in (degrade or {}).items()
-                        if float(v) != severity and max(float(v), severity) > 1.0))
+    has anyway, or with both levels at most 1 (where every factor is off), makes the same images, so
+    the dataset is shared with the plain one."""
+    return tuple(sorted((k, v) for k, v in normal_degrade(degrade).items()
+                        if v != severity and max(v, severity) > 1.0))
 
 
 def dataset_for(spec: DataSpec, progress: bool) -> Path:
@@ -249,6 +255,17 @@ def train_run(name: str, data: Path, run_dir: Path, seed: int, overrides: list[s
     resume = run_dir.exists() and (run_dir / "config.yaml").exists()
     train(cfg, resume=resume)
     return run_dir
+
+
+def _check_run_folders(out: Path, worlds, seeds, runs, specs: dict) -> None:
+    """:func:`_check_same_data` of every run folder of the experiment, from the datasets' names
+    (before they are generated)."""
+    from caml_seg.data.default import data_home
+
+    for world in worlds:
+        for seed in seeds:
+            for name in runs:
+                _check_same_data(out / world / f"seed{seed}" / name, data_home() / specs[world].name())
 
 
 def _check_same_data(run_dir: Path, data: Path) -> None:
@@ -327,8 +344,9 @@ def run_experiment(out: Path, worlds: list[str], seeds: list[int], frames: int, 
         results["settings"]["degrade"] = dict(degrade)
     batch = 16
     held = effective_degrade(noise, degrade)
-    data = {w: dataset_for(DataSpec(w, frames, sequences, gen_size, data_seed, fps, noise, held), progress)
-            for w in worlds}
+    specs = {w: DataSpec(w, frames, sequences, gen_size, data_seed, fps, noise, held) for w in worlds}
+    _check_run_folders(out, worlds, seeds, runs_on, specs)  # before generating anything
+    data = {w: dataset_for(specs[w], progress) for w in worlds}
     test = {w: dataset_for(DataSpec(w, frames, test_sequences, gen_size, data_seed + TEST_SEED_OFFSET, fps, noise,
                                     held), progress) for w in worlds} if test_sequences > 0 else {}
     if stand_in is None and pretrain_sequences > 0:

@@ -125,13 +125,13 @@ def _earlier_levels(path: Path, worlds: list[str], levels: list[float], degrade:
         old = json.loads(path.read_text())
     except json.JSONDecodeError:
         return {}  # written atomically, so only a file not made by a sweep; it is replaced
-    if old.get("sweep") != "noise" or old.get("worlds") != worlds or not isinstance(old.get("results"), dict):
-        return {}
-    if (old.get("degrade") or {}) != degrade:
+    if old.get("sweep") == "noise" and (old.get("degrade") or {}) != degrade:  # (before it is replaced below)
         from caml_seg.errors import UsageError
 
         raise UsageError(f"{path} is a sweep with --degrade {degrade_text(old.get('degrade')) or '(none)'}, this one "
                          f"has --degrade {degrade_text(degrade) or '(none)'}: give it another --out")
+    if old.get("sweep") != "noise" or old.get("worlds") != worlds or not isinstance(old.get("results"), dict):
+        return {}
     wanted = {f"{lv:g}" for lv in levels}
     return {k: v for k, v in old["results"].items() if k in wanted}
 
