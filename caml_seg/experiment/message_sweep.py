@@ -281,7 +281,7 @@ def write_plot(sweep: dict, path: Path) -> Path:
     from caml_seg.experiment.report import _savefig_atomic
 
     figures = table(sweep)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(7, 5))
     xs = [p["bytes"] for p in sweep["points"]]
     colours = iter(plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4)
     for level, worlds in figures.items():
@@ -299,7 +299,8 @@ def write_plot(sweep: dict, path: Path) -> Path:
     ax.set_xlabel(f"bytes per frame at {sweep['size']}² (log)")
     ax.set_ylabel("mIoU (%)")
     ax.set_title("CAML student against the size of the drone's message")
-    ax.legend(fontsize=7)
+    # below the axes: inside, it covers the points at one end whichever corner it takes
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
     fig.tight_layout()
     _savefig_atomic(fig, path)
     plt.close(fig)
