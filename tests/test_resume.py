@@ -8,16 +8,17 @@ On CPU with a fixed seed its checkpoints (every tensor: weights, buffers, optimi
 metrics.jsonl (timing apart) and eval.json equal those of a run that was never interrupted. The
 runs train at the default precision (bf16 autocast on a CPU that has it): a resumed run redoes the
 same kernels on the same inputs, so it is exact in bf16 too.
+
+Every run is a process of its own, forked from the test's process, which has torch imported already
+(a fresh interpreter spends about 6 s of CPU importing torch, torchvision and smp before it trains a
+step); each kill is a real SIGKILL of that process.
 """
 
 from __future__ import annotations
 
 import json
-import os
+import multiprocessing
 import signal
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -27,7 +28,6 @@ import yaml
 TIMING = {"train_s", "val_s", "checkpoint_s", "frames_per_s"}
 CHECKPOINTS = ("teacher.pt", "teacher_last.pt", "student.pt", "student_last.pt")
 STEPS_PER_EPOCH = 4  # 16 training frames of the tiny world, batch 4
-RUN = Path(__file__).with_name("run_caml_seg.py")  # caml-seg with --kill
 
 
 def _args(data, out, *extra):
@@ -41,14 +41,24 @@ def _args(data, out, *extra):
             "lr=0.01", *extra]
 
 
+def _caml_seg(argv):
+    import run_caml_seg  # tests/run_caml_seg.py: caml-seg with --kill, its callback in this process only
+
+    raise SystemExit(run_caml_seg.main(argv))
+
+
 def _run(args, kill=None):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.run([sys.executable, str(RUN), *(["--kill", kill] if kill else []), *args], env=env,
-                          capture_output=True, text=True, timeout=900)
-    if kill:
-        assert proc.returncode == -signal.SIGKILL, (kill, proc.returncode, proc.stderr[-3000:])
-    else:
-        assert proc.returncode == 0, proc.stderr[-3000:]
+    """caml-seg ``args`` in a forked process; with ``kill``, SIGKILLed when training reaches it."""
+    proc = multiprocessing.get_context("fork").Process(target=_caml_seg,
+                                                       args=([*(["--kill", kill] if kill else []), *args],))
+    proc.start()
+    proc.join(900)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
+        raise AssertionError(f"{kill or 'no kill'}: still running after 900 s")
+    # a failed run's message and traceback are in this test's captured stderr
+    assert proc.exitcode == (-signal.SIGKILL if kill else 0), (kill, proc.exitcode)
 
 
 def _metrics(run):
