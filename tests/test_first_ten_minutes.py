@@ -1,17 +1,22 @@
 """What a newcomer types first: generate → train → eval → predict → view, each with its default
-options, in a fresh folder, as separate processes (the way a shell runs them). Only the sizes are
-made small (--frames, --size, epochs=, size=) and the model: both tests train on the small real
-encoder tu-lcnet_035, since what they check (the folders, the split, what each command prints and
-writes) does not depend on the model; everything else is the commands' defaults."""
+options, in a fresh folder. Only the sizes are made small (--frames, --size, epochs=, size=) and the
+model: both tests train on the small real encoder tu-lcnet_035, since what they check (the folders,
+the split, what each command prints and writes) does not depend on the model; everything else is
+the commands' defaults. ``generate`` runs as a process of its own, the way a shell runs it (it does
+not import torch: a second of CPU); the others run in the test's process, in that folder, with what
+they print to stdout and stderr read back: a fresh interpreter would spend about 6 s of CPU
+importing torch, torchvision and smp for each."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import yaml
@@ -26,12 +31,35 @@ TRAIN_SMALL = ["epochs=1", "size=64", "progress=false"]
 
 
 def caml_seg(cwd: Path, *args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    r = subprocess.run([sys.executable, "-m", "caml_seg", *args], cwd=cwd, env=env, capture_output=True, text=True,
-                       timeout=600)
+    """``caml-seg ARGS`` in ``cwd``: generate in a process of its own, the other commands in this one."""
+    if args[0] == "generate":
+        env = {**os.environ, "PYTHONPATH": str(REPO), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+        r = subprocess.run([sys.executable, "-m", "caml_seg", *args], cwd=cwd, env=env, capture_output=True,
+                           text=True, timeout=600)
+    else:
+        r = _in_this_process(cwd, args)
     assert r.returncode == 0, f"caml-seg {' '.join(args)} failed ({r.returncode}):\n{r.stdout}\n{r.stderr}"
     assert "Traceback" not in r.stderr
     return r
+
+
+def _in_this_process(cwd: Path, args) -> subprocess.CompletedProcess:
+    import pytest
+    import torch
+
+    from caml_seg.cli import main
+
+    threads, here = torch.get_num_threads(), os.getcwd()
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err, \
+            contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), pytest.MonkeyPatch.context() as mp:
+        mp.chdir(cwd)
+        try:
+            code = main(list(args))
+        finally:
+            torch.set_num_threads(threads)  # a run's threads= setting is for its own process
+            os.chdir(here)
+        out.seek(0), err.seek(0)
+        return subprocess.CompletedProcess(["caml-seg", *args], code, out.read(), err.read())
 
 
 def table_rows(text: str) -> dict[str, tuple[str, str]]:
