@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -26,7 +24,6 @@ from caml_seg.models.checkpoint import save_checkpoint
 CLASSES = [{"id": 0, "name": "floor", "color": [128, 64, 128]}, {"id": 1, "name": "wall", "color": [102, 102, 156]},
            {"id": 2, "name": "box", "color": [250, 170, 30]}, {"id": 3, "name": "person", "color": [220, 20, 60]}]
 
-REPO = Path(__file__).resolve().parents[1]
 SIZE = 32
 TRAIN = ["epochs=1", f"size={SIZE}", "batch_size=4", "workers=0", "progress=false"]
 
@@ -170,24 +167,28 @@ def test_bad_data_is_a_clear_error_in_train_eval_and_predict(breaker, ds, ckpts,
     assert rc == 2 and (rel if breaker is not break_agent_gone else "seq_000/drone: line 2") in out
 
 
-def test_a_bad_frame_read_by_a_loader_worker_is_the_same_clear_error(ds, ckpts, tmp_path):
+def test_a_bad_frame_read_by_a_loader_worker_is_the_same_clear_error(ds, ckpts, tmp_path, capfd):
     """A DataLoader worker's exception reaches the main process as a RuntimeError holding a
-    traceback; bad frames travel as data instead, so the message and exit code are the same."""
+    traceback; bad frames travel as data instead, so the message and exit code are the same. (Both
+    commands run in this process, their worker a process forked from it; capfd reads what either
+    wrote to the file descriptors, a traceback printed by the worker too.)"""
     rel, why = break_label(ds)
     cmds = {
         "eval": ["eval", ckpts["caml"], "--data", ds, "--quiet", "--workers", "1", "--json", tmp_path / "e.json"],
         "train": ["train", "--variant", "fcn", "--data", ds, "--out", tmp_path / "run", *TRAIN, "workers=1",
                   "cache_gb=0"],
     }
-    # caml-seg with the test-only encoder=tiny registered (the checkpoints' encoder), nothing else
-    run_caml_seg = REPO / "tests" / "run_caml_seg.py"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
+    threads = torch.get_num_threads()
     for name, argv in cmds.items():
-        p = subprocess.run([sys.executable, str(run_caml_seg), *map(str, argv)], capture_output=True, text=True,
-                           cwd=REPO, env=env, timeout=300)
-        assert p.returncode == 2, (name, p.stdout, p.stderr)
-        assert "Traceback" not in p.stderr, p.stderr
-        assert f"caml-seg {name}: error: {ds / rel}: {why}" in p.stderr
+        try:
+            code = main([str(a) for a in argv])
+        finally:
+            torch.set_num_threads(threads)
+        out, err = capfd.readouterr()
+        assert code == 2, (name, out, err)
+        assert "Traceback" not in err, err
+        assert f"caml-seg {name}: error: {ds / rel}: {why}" in err
+    assert not (tmp_path / "e.json").exists()
 
 
 # --------------------------------------------------------------------------- --skip-bad
