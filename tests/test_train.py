@@ -116,8 +116,9 @@ def test_a_model_overfits_eight_frames(tiny_dataset):
     ds = SegmentationDataset(tiny_dataset, sequences=["seq_000"], size=64, roles=("ground",), modalities=("rgb",))
     b = collate([ds[i] for i in range(8)])
     model = build_model("fcn", "student", ds.num_classes, decoder="fcn4s")
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    for _ in range(80):
+    # at lr 3e-3 it is at 0.96 after 60 steps (0.95 after 80 at 1e-3; a step is 0.3 s of CPU)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(60):
         loss = cross_entropy(model(b["inputs"], b["present"]), b["label"])
         opt.zero_grad()
         loss.backward()
