@@ -33,7 +33,9 @@ _spec = importlib.util.spec_from_file_location("viewer_screenshots", ROOT / "scr
 vs = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(vs)
 
-WIDTH, HEIGHT = 960, 540  # the software rasterizer draws every frame on the CPU: keep the page small
+# the software rasterizer draws every frame on the CPU: keep the page small (at 960×540 this test
+# took 87 s of CPU, at 640×360 70 s, every 2D view's image still covering all of its box)
+WIDTH, HEIGHT = 640, 360
 TITLE_BAR = 24  # px of a view's title (or tab) bar at device scale 1
 ALL_HIDDEN = dict.fromkeys(vs.PANELS, "hidden")  # the blueprint's views fill the page
 SHOWN = 3  # frames served (--max-frames)
