@@ -169,6 +169,16 @@ def runs(tiny_dataset, tmp_path_factory):
     return _Runs(tiny_dataset, tmp_path_factory)
 
 
+def pytest_collection_modifyitems(items):
+    """The test files with a test marked ``slow`` first, each file's tests kept together and in
+    order: pyproject's ``--dist loadscope --no-loadscope-reorder`` hands the files to the two
+    workers in this order, so the long files start at once, side by side, and the short ones fill
+    in after them (by default pytest-xdist hands out the files with the most tests first, and a file
+    of four long tests came last, one worker running it alone while the other had finished)."""
+    slow = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow)  # a stable sort: otherwise collection order
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _torch_threads():
     # one thread a worker under pytest-xdist (one worker a core), else both cores

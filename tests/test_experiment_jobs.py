@@ -65,6 +65,7 @@ def sequential(tmp_path_factory):
         yield out
 
 
+@pytest.mark.slow
 def test_jobs_side_by_side_give_the_sequential_figures(sequential, tmp_path):
     out = tmp_path / "jobs"
     p = caml_seg(*args(out, quiet=False), "--jobs", "2")
@@ -86,6 +87,7 @@ def test_jobs_side_by_side_give_the_sequential_figures(sequential, tmp_path):
     assert (out / "results.md").exists()
 
 
+@pytest.mark.slow
 def test_a_local_ray_cluster_gives_the_sequential_figures(sequential, tmp_path):
     import ray  # in the dev extra, as caml-seg[ray]
 
@@ -104,6 +106,7 @@ def test_a_local_ray_cluster_gives_the_sequential_figures(sequential, tmp_path):
         assert int(re.search(r"process (\d+)", head).group(1)) != os.getpid()  # trained in a Ray worker
 
 
+@pytest.mark.slow
 def test_a_job_killed_while_it_trains_is_redone_alone_and_loses_nothing_else(sequential, tmp_path):
     out = tmp_path / "killed"
     runs = {name: out / "indoor" / "seed0" / name for name in ("fcn", "caml", "rgb2")}

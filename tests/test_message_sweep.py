@@ -45,6 +45,7 @@ def test_bad_message_sweeps_are_refused_before_any_work(tmp_path, monkeypatch, c
     assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists() and not (tmp_path / "r.md").exists()
 
 
+@pytest.mark.slow
 def test_a_tiny_message_sweep_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
     out, report = tmp_path / "runs", tmp_path / "results.md"

@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import nbformat
 import numpy as np
+import pytest
 from nbclient import NotebookClient
 from viz_world import read_rrd
 
@@ -18,6 +19,7 @@ from caml_seg.models import load_checkpoint
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "quickstart.ipynb"
 
 
+@pytest.mark.slow
 def test_quickstart_notebook_executes(tmp_path, monkeypatch):
     monkeypatch.setenv("CAML_QUICKSTART", "tiny")
     monkeypatch.setenv("CAML_QUICKSTART_DIR", str(tmp_path / "out"))

@@ -31,6 +31,7 @@ def test_a_severity_outside_the_sweep_or_the_scale_is_refused_before_any_work(tm
     assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists() and not (tmp_path / "r.md").exists()
 
 
+@pytest.mark.slow
 def test_a_tiny_sweep_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
     out, report = tmp_path / "runs", tmp_path / "results.md"
@@ -180,6 +181,7 @@ def test_experiments_side_by_side_generate_a_shared_dataset_once(tmp_path, monke
     assert (got[0] / ".complete").exists()
 
 
+@pytest.mark.slow
 def test_a_sweep_with_haze_held_off_degrades_by_darkness_alone(tmp_path, monkeypatch):
     """``--degrade haze:0``: every level's worlds are generated with haze off and darkness at the
     severity; the sweep has its own section and plot, and the joint sweep's section is kept."""

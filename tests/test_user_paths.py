@@ -158,6 +158,7 @@ def test_generate_refuses_bad_settings_before_writing(tmp_path, capsys, extra, n
 # --------------------------------------------------------------------------- experiment
 
 
+@pytest.mark.slow
 def test_experiment_only_data_seed_stand_in_and_resume(tmp_path, monkeypatch):
     """`--only fcn --data-seed 7 --pretrain-sequences 1`: the worlds are generated with data seed 7,
     the ImageNet stand-in on seed 7 + 2000 of both worlds, and it initialises the one run trained
