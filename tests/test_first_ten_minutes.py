@@ -49,15 +49,14 @@ def _in_this_process(cwd: Path, args) -> subprocess.CompletedProcess:
 
     from caml_seg.cli import main
 
-    threads, here = torch.get_num_threads(), os.getcwd()
+    threads = torch.get_num_threads()
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err, \
             contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), pytest.MonkeyPatch.context() as mp:
-        mp.chdir(cwd)
+        mp.chdir(cwd)  # and back to this process's folder at the end
         try:
             code = main(list(args))
         finally:
             torch.set_num_threads(threads)  # a run's threads= setting is for its own process
-            os.chdir(here)
         out.seek(0), err.seek(0)
         return subprocess.CompletedProcess(["caml-seg", *args], code, out.read(), err.read())
 
