@@ -163,10 +163,18 @@ def _panoptic_pool(rng: np.random.Generator) -> list[tuple[bytes, list[dict]]]:
 
 
 def _depth_frame(rng: np.random.Generator) -> np.ndarray:
-    """A monocular-depth-like video frame: the benchmark's depth as 8-bit nearness (BGR)."""
-    mm = cv2.imdecode(np.frombuffer(_depth(rng), np.uint8), cv2.IMREAD_UNCHANGED).astype(np.float32)
-    near = np.clip(1.0 - mm / 6000.0, 0.0, 1.0)
-    return cv2.cvtColor((near * 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    """A monocular-depth-like video frame (BGR): 8-bit nearness of the benchmark's scene (a floor
+    ramp and a wavy wall) with a few nearer boxes, as smooth as a network's estimate is. A depth
+    network has no sensor speckle or holes, so the bags' noisy depth is not used here (docs/coped.md
+    gives the import's figures with both)."""
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    z = 1.5 + 2.5 * y / H + 0.8 * np.sin(x / 90.0) + rng.uniform(-0.3, 0.3)
+    for _ in range(4):  # objects: nearer, sharp-edged boxes, softened like a network's output
+        x0, y0 = int(rng.integers(0, W - 120)), int(rng.integers(0, H - 120))
+        z[y0:y0 + int(rng.integers(40, 120)), x0:x0 + int(rng.integers(40, 120))] *= rng.uniform(0.4, 0.8)
+    near = np.clip(1.0 - z / 6.0, 0.0, 1.0)
+    grey = cv2.GaussianBlur((near * 255).astype(np.uint8), (0, 0), 2.0)
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
 
 
 def write_release(root: Path, gigabytes: float, seed: int = 0) -> tuple[list[Path], int]:
