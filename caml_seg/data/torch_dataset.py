@@ -105,6 +105,18 @@ class BadFrame(NamedTuple):
     message: str
 
 
+def raw_or_bad(ds, i: int):
+    """``ds.raw(i)``, or the :class:`BadFrame` that stands for it when a file of the frame fails to
+    read and the dataset skips bad frames (``ds.skips``) or runs in a loader worker, where the
+    error would otherwise end the whole run; in the main process without skipping it is raised."""
+    try:
+        return ds.raw(i)
+    except DataError as exc:
+        if ds.skips is None and get_worker_info() is None:
+            raise
+        return BadFrame(ds.frame_key(i), str(exc.path), exc.message)
+
+
 class SkipLog:
     """Frames skipped for bad data (``--skip-bad``): each frame once, with the first reason,
     however many epochs, datasets or loader workers met it."""
@@ -286,12 +298,9 @@ class SegmentationDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict | BadFrame:
         seq, frame = self.items[i]
-        try:
-            raw = self.raw(i)
-        except DataError as exc:
-            if self.skips is None and get_worker_info() is None:
-                raise
-            return BadFrame(self.frame_key(i), str(exc.path), exc.message)
+        raw = raw_or_bad(self, i)
+        if isinstance(raw, BadFrame):
+            return raw
         s = self.size
         inputs: dict[str, dict[str, torch.Tensor]] = {}
         present: dict[str, dict[str, torch.Tensor]] = {}

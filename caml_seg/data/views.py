@@ -24,12 +24,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, get_worker_info
+from torch.utils.data import Dataset
 
 from caml_seg.core.errors import DataError, UsageError
 from caml_seg.data.check import read_agent
 from caml_seg.data.format import INFO_FILE, MODALITIES, ROLES, DatasetReader, depth_to_metres
-from caml_seg.data.torch_dataset import BadFrame, FrameCache, SkipLog, fill_cache, normalize_rgb, resize
+from caml_seg.data.torch_dataset import (
+    BadFrame,
+    FrameCache,
+    SkipLog,
+    fill_cache,
+    normalize_rgb,
+    raw_or_bad,
+    resize,
+)
 
 #: the one role key of a ViewDataset's samples
 VIEW = "view"
@@ -131,12 +139,9 @@ class ViewDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict | BadFrame:
         n, seq, frame, agent, depth = self.items[i]
-        try:
-            raw = self.raw(i)
-        except DataError as exc:
-            if self.skips is None and get_worker_info() is None:
-                raise
-            return BadFrame(self.frame_key(i), str(exc.path), exc.message)
+        raw = raw_or_bad(self, i)
+        if isinstance(raw, BadFrame):
+            return raw
         img = raw[self.modality]
         x = normalize_rgb(img) if self.modality == "rgb" else depth_to_metres(img, depth)[None]
         label = raw["label"]
