@@ -199,6 +199,7 @@ def merge(loaded: list[tuple[Path, dict]]) -> dict:
     """One message sweep from several ``sweep.json`` (e.g. a severity per process): their severities
     side by side; they must have the same points."""
     from caml_seg.core.errors import DataError
+    from caml_seg.experiment.report import join_commands
 
     first_path, merged = loaded[0]
     merged = json.loads(json.dumps(merged))
@@ -210,8 +211,7 @@ def merge(loaded: list[tuple[Path, dict]]) -> dict:
             raise DataError(path, f"holds severities {sorted(clash)} already in another of the files")
         merged["results"].update(sw["results"])
         merged["levels"] = sorted(set(merged["levels"]) | set(sw["levels"]))
-        if sw.get("command") and sw["command"] not in merged["command"]:
-            merged["command"] = f"{merged['command']} ; {sw['command']}"
+        merged["command"] = join_commands([merged.get("command"), sw.get("command")])
     register(parse_points(",".join(p["token"] for p in merged["points"])))
     return merged
 

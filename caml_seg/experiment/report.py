@@ -292,6 +292,12 @@ def load_results(path) -> dict:
     return res
 
 
+def join_commands(commands) -> str:
+    """The commands of results merged from runs made apart, each once and in order, joined by
+    " ; " (a command that is itself such a join counts as its parts)."""
+    return " ; ".join(dict.fromkeys(part for c in commands if c for part in c.split(" ; ")))
+
+
 def merge_results(paths) -> dict:
     """One results dict from the ``results.json`` of experiments run apart (e.g. one per world, in
     parallel): their worlds side by side. They must share settings and rows."""
@@ -318,8 +324,7 @@ def merge_loaded(items: list[tuple[Path, dict]]) -> dict:
             raise DataError(path, f"holds world(s) {sorted(clash)} already in another of the files")
         merged["worlds"].update(res["worlds"])
         merged["seeds"] = sorted(set(merged["seeds"]) | set(res["seeds"]))
-        if res.get("command") and res["command"] not in (merged.get("command") or "").split(" ; "):
-            merged["command"] = " ; ".join(c for c in (merged.get("command"), res["command"]) if c)
+        merged["command"] = join_commands([merged.get("command"), res.get("command")])
         if "elapsed_s" in merged or "elapsed_s" in res:
             merged["elapsed_s"] = max(merged.get("elapsed_s") or 0, res.get("elapsed_s") or 0) or None
     return merged

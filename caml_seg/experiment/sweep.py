@@ -153,7 +153,7 @@ def merge_sweeps(paths) -> dict:
     each severity their worlds side by side (:func:`~caml_seg.experiment.report.merge_loaded`); a
     severity that only some of them reached yet keeps the worlds it has."""
     from caml_seg.core.errors import DataError
-    from caml_seg.experiment.report import load_results, merge_loaded
+    from caml_seg.experiment.report import join_commands, load_results, merge_loaded
 
     loaded = [(Path(p), load_results(p)) for p in paths]
     for path, sw in loaded:
@@ -168,8 +168,7 @@ def merge_sweeps(paths) -> dict:
                                   "they do not merge")
     levels = sorted({float(k) for _, sw in loaded for k in sw["results"]})
     worlds = list(dict.fromkeys(w for _, sw in loaded for w in sw["worlds"]))
-    commands = list(dict.fromkeys(sw.get("command") for _, sw in loaded if sw.get("command")))
-    merged = {"sweep": "noise", "command": " ; ".join(commands), "levels": levels, "worlds": worlds, "degrade": degrade,
+    merged = {"sweep": "noise", "command": join_commands(sw.get("command") for _, sw in loaded), "levels": levels, "worlds": worlds, "degrade": degrade,
               "seeds": sorted({s for _, sw in loaded for s in sw["seeds"]}), "results": {}}
     for level in levels:
         key = f"{level:g}"
