@@ -168,8 +168,8 @@ def merge_sweeps(paths) -> dict:
                                   "they do not merge")
     levels = sorted({float(k) for _, sw in loaded for k in sw["results"]})
     worlds = list(dict.fromkeys(w for _, sw in loaded for w in sw["worlds"]))
-    merged = {"sweep": "noise", "command": join_commands(sw.get("command") for _, sw in loaded), "levels": levels, "worlds": worlds, "degrade": degrade,
-              "seeds": sorted({s for _, sw in loaded for s in sw["seeds"]}), "results": {}}
+    merged = {"sweep": "noise", "command": join_commands(sw.get("command") for _, sw in loaded), "levels": levels,
+              "worlds": worlds, "degrade": degrade, "seeds": sorted({s for _, sw in loaded for s in sw["seeds"]}), "results": {}}
     for level in levels:
         key = f"{level:g}"
         merged["results"][key] = merge_loaded([(p, sw["results"][key]) for p, sw in loaded if key in sw["results"]])
