@@ -162,10 +162,10 @@ class Viewer:
                  panels: dict[str, str] | None = None, start_timeout: float = 240.0):
         self.page = browser.new_page(viewport={"width": width, "height": height})
         self.responses: list[tuple[str, int]] = []
-        self.console_errors: list[str] = []
         self.page.route("**/*", self._only_local)
         self.page.on("response", lambda r: self.responses.append((r.url, r.status)))
-        self.page.on("console", lambda m: m.type == "error" and self.console_errors.append(m.text))
+        # no console listener: the viewer logs to the console all the time, and each message passed
+        # to Python cost about 9 s of CPU a page (the browser test: 79 s of CPU with it, 61 without)
         self.page.goto(url)
         # index.html sets window._handle once the WASM app has started
         self.page.wait_for_function("() => window._handle !== undefined", timeout=start_timeout * 1000,
