@@ -29,6 +29,8 @@ and under autocast, measured alternately in the same run. ``train_end_to_end`` t
 
 from __future__ import annotations
 
+import copy
+import functools
 import os
 import platform
 import statistics
@@ -53,8 +55,24 @@ def codec_args(variant: str, codec: dict | None) -> dict:
     return {k: v for k, v in (codec or {}).items() if v is not None} if ("aerial", "rgb") in VARIANTS[variant]["student"] else {}
 
 
+@functools.cache
+def _built(variant: str, stage: str, codec: tuple):
+    return build_model(variant, stage, BENCH_CLASSES, **dict(codec))
+
+
+def bench_model(variant: str, stage: str = "student", codec: dict | None = None):
+    """A new model of ``variant``'s ``stage`` as the bench measures it (random weights; a student
+    with ``codec``): a copy of the one built the first time in this process. A bench times each
+    model in up to six settings (the main row, fp32 and amp, training and evaluation), and building
+    smp's encoders again costs 0.2–0.8 s a model on a CPU, copying one a tenth of that. The models
+    are kept until :func:`run_bench` returns."""
+    kw = codec_args(variant, codec) if stage == "student" else {}
+    return copy.deepcopy(_built(variant, stage, tuple(sorted(kw.items()))))
+
+
 def bench_student(variant: str, codec: dict | None = None):
-    """The student of ``variant`` as the bench measures it (random weights), with ``codec``."""
+    """The student of ``variant`` as the bench measures it (random weights), with ``codec``,
+    built now: its weights follow torch's seed."""
     return build_model(variant, "student", BENCH_CLASSES, **codec_args(variant, codec))
 
 
@@ -150,10 +168,10 @@ def train_step(variant: str, size: int, batch: int, device: torch.device, genera
     fp32 losses, channels_last where :func:`caml_seg.core.precision.use_channels_last` says so."""
     cl = precision.use_channels_last(device, True, dtype)
     fmt = torch.channels_last if cl else torch.contiguous_format
-    student = bench_student(variant, codec).to(device, memory_format=fmt).train()
+    student = bench_model(variant, "student", codec).to(device, memory_format=fmt).train()
     teacher = None
     if VARIANTS[variant]["teacher"] is not None:
-        teacher = build_model(variant, "teacher", BENCH_CLASSES).to(device, memory_format=fmt).eval()
+        teacher = bench_model(variant, "teacher").to(device, memory_format=fmt).eval()
     model_for_inputs = teacher or student
     inputs, present, label = make_batch(model_for_inputs, batch, size, device, generator)
     inputs = _channels_last(inputs, cl)
@@ -205,7 +223,7 @@ def eval_latency_ms(variant: str, size: int, batch: int, repeats: int, device: t
                     generator: torch.Generator, dtype=None, codec: dict | None = None) -> float:
     """Median ms of the deployed student's forward pass on ``batch`` frames in ``dtype``."""
     cl = precision.use_channels_last(device, True, dtype)
-    model = bench_student(variant, codec).to(device).eval()
+    model = bench_model(variant, "student", codec).to(device).eval()
     if cl:
         model = model.to(memory_format=torch.channels_last)
     inputs, present, _ = make_batch(model, batch, size, device, generator)
@@ -277,10 +295,10 @@ def train_end_to_end(variant: str, size: int, data: str | None, overrides: Seque
 def bench_variant(variant: str, size: int, device: torch.device, repeats: int, train_batch: int,
                   train_steps: int, seed: int = 0, dtype=None, codec: dict | None = None) -> dict:
     g = torch.Generator().manual_seed(seed)
-    model = bench_student(variant, codec).to(device).eval()
+    model = bench_model(variant, "student", codec).to(device).eval()
     teacher_params = None
     if VARIANTS[variant]["teacher"] is not None:
-        teacher_params = count_params(build_model(variant, "teacher", BENCH_CLASSES))
+        teacher_params = count_params(_built(variant, "teacher", ()))
     one = make_batch(model, 1, size, device, g)
     many = make_batch(model, 32, size, device, g)
     flops = forward_flops(model, one[0], one[1])
@@ -340,16 +358,19 @@ def run_bench(variants: Sequence[str] = tuple(VARIANTS), *, size: int, device: s
     dtype = precision.autocast_dtype(dev, amp)
     batch = train_batch or (32 if dev.type == "cuda" else 8)
     rows = []
-    for v in variants:
-        if progress:
-            progress(v)
-        rows.append(bench_variant(v, size, dev, repeats, batch, train_steps, dtype=dtype, codec=codec))
-    out = {"device": device_name(dev), "size": [size, size], "torch": torch.__version__,
-           "precision": precision.describe(dtype), "codec": {k: v for k, v in (codec or {}).items() if v is not None} or None,
-           "rows": rows}
-    if compare_sizes:
-        out["precision_rows"] = compare_precision(variants, compare_sizes, dev, batch, train_steps, repeats, progress,
-                                                  codec)
+    try:
+        for v in variants:
+            if progress:
+                progress(v)
+            rows.append(bench_variant(v, size, dev, repeats, batch, train_steps, dtype=dtype, codec=codec))
+        out = {"device": device_name(dev), "size": [size, size], "torch": torch.__version__,
+               "precision": precision.describe(dtype),
+               "codec": {k: v for k, v in (codec or {}).items() if v is not None} or None, "rows": rows}
+        if compare_sizes:
+            out["precision_rows"] = compare_precision(variants, compare_sizes, dev, batch, train_steps, repeats,
+                                                      progress, codec)
+    finally:
+        _built.cache_clear()  # the models bench_model copied from
     return out
 
 
