@@ -4,7 +4,10 @@ export is atomic; bad input is exit 2."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import shutil
 
 import numpy as np
 import onnx
@@ -17,17 +20,21 @@ VARIANTS = ["fcn", "aml", "caml", "prefusion"]
 
 @pytest.fixture(scope="module")
 def exports(runs, tmp_path_factory):
-    """variant → (its run, its export folder), exported once per module."""
+    """variant → (its run, its export folder), exported once per module by ``export --check``,
+    whose standard output is kept in ``get.printed[variant]``."""
     root = tmp_path_factory.mktemp("exports")
     done = {}
 
     def get(variant):
         if variant not in done:
-            out = root / variant
-            assert main(["export", str(runs(variant)), "--out", str(out)]) == 0
+            out, printed = root / variant, io.StringIO()
+            with contextlib.redirect_stdout(printed):
+                assert main(["export", str(runs(variant)), "--out", str(out), "--check"]) == 0
             done[variant] = (runs(variant), out)
+            get.printed[variant] = printed.getvalue()
         return done[variant]
 
+    get.printed = {}
     return get
 
 
@@ -38,7 +45,7 @@ def _graph_io(path):
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_onnxruntime_agrees_with_pytorch_with_and_without_the_drone(exports, variant, tiny_dataset, capsys):
+def test_onnxruntime_agrees_with_pytorch_with_and_without_the_drone(exports, variant, tiny_dataset):
     from caml_seg.data.format import DatasetReader
     from caml_seg.deploy.check import check_export
     from caml_seg.models import load_checkpoint
@@ -58,9 +65,9 @@ def test_onnxruntime_agrees_with_pytorch_with_and_without_the_drone(exports, var
         assert r["pixels"] == 24 * 64 * 64
         assert r["argmax_agreement"] >= 0.999, (c, r)
         assert r["max_abs_logit_diff"] < 1e-3, (c, r)
-    # and the command prints the same comparison on the run's validation frames, exit 0
-    assert main(["export", str(run), "--out", str(out), "--check"]) == 0
-    printed = capsys.readouterr().out
+    # and the command (`export --check`, exit 0) printed the same comparison on the run's validation frames
+    printed = exports.printed[variant]
+    assert "onnxruntime (CPU) against PyTorch on 8 frame(s) of" in printed
     assert ("with drone: max |logit difference|" in printed) == two
     assert "without drone: max |logit difference|" in printed and "argmax agreement" in printed
 
@@ -133,9 +140,10 @@ def test_the_onnx_predictor_gives_the_python_predictors_labels(exports, tiny_dat
         onnx_side.predict(g.astype(np.float32))
 
 
-def test_an_export_replaces_an_earlier_one_whole_and_refuses_another_folder(runs, tmp_path, capsys):
+def test_an_export_replaces_an_earlier_one_whole_and_refuses_another_folder(exports, runs, tmp_path, capsys):
     out = tmp_path / "exp"
-    assert main(["export", str(runs("caml")), "--out", str(out)]) == 0
+    shutil.copytree(exports("caml")[1], out)  # an earlier export of the caml pair
+    assert sorted(p.name for p in out.iterdir()) == ["drone.onnx", "ground.onnx", "model.json"]
     assert main(["export", str(runs("fcn")), "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["ground.onnx", "model.json"]  # the caml pair is gone
     assert json.loads((out / "model.json").read_text())["variant"] == "fcn"
