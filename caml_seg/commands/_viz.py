@@ -96,7 +96,7 @@ def run_stream(args, *, dataset: str, models=(), size: int | None = None, device
     from tqdm import tqdm
 
     from caml_seg.data.format import DatasetReader
-    from caml_seg.data.torch_dataset import SkipLog
+    from caml_seg.data.samples import SkipLog
     from caml_seg.viz.blueprint import APP_ID, default_blueprint
     from caml_seg.viz.frames import count_frames, select_sequences
     from caml_seg.viz.sinks import Sink, parse_target

@@ -20,7 +20,7 @@ from caml_seg.core.errors import DataError, UsageError
 from caml_seg.data.check import read_agent
 from caml_seg.data.format import MODALITIES, ROLES, DatasetReader, depth_to_metres
 from caml_seg.data.register import plane_warp, scale_intrinsics
-from caml_seg.data.torch_dataset import normalize_rgb, resize
+from caml_seg.data.samples import normalize_rgb, resize
 
 
 @dataclass
@@ -96,7 +96,7 @@ def iter_frames(reader: DatasetReader, sequences: Sequence[str], size: int | Non
     """Frames of ``sequences`` in order, every ``every``-th, at most ``max_frames`` in all.
 
     A frame with bad files raises its DataError, or with ``skips`` (a
-    :class:`~caml_seg.data.torch_dataset.SkipLog`) is counted there and left out."""
+    :class:`~caml_seg.data.samples.SkipLog`) is counted there and left out."""
     if every < 1:
         raise UsageError(f"--every must be at least 1, got {every}")
     if size is not None and size < 8:

@@ -10,7 +10,7 @@ from caml_seg.core.errors import UsageError
 from caml_seg.data.check import read_agent
 from caml_seg.data.format import DatasetReader
 from caml_seg.data.register import ground_plane_z, register_views
-from caml_seg.data.torch_dataset import resize
+from caml_seg.data.samples import resize
 from caml_seg.viz import strips as st
 
 

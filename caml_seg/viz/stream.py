@@ -172,11 +172,11 @@ def stream(rec, reader: DatasetReader, sequences: Sequence[str], *, size: int | 
     """Log ``sequences`` of ``reader`` into ``rec``; with ``models``, their predictions too
     (then ``size`` is required: the side the models run at). ``rec=None`` logs nothing (for
     ``--strips`` alone). ``skips``: a SkipLog that counts frames with bad files instead of raising
-    (see :func:`~caml_seg.viz.frames.iter_frames`)."""
-    import torch
+    (see :func:`~caml_seg.viz.frames.iter_frames`). Without ``models`` torch is not imported."""
+    if models:
+        import torch
 
-    from caml_seg.models.metrics import ConfusionMatrix
-
+        from caml_seg.models.metrics import ConfusionMatrix
     if models and size is None:
         raise ValueError("predictions need a model input size")
     plane_z = None
