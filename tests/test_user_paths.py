@@ -173,7 +173,7 @@ def test_experiment_only_data_seed_stand_in_and_resume(tmp_path, monkeypatch):
     monkeypatch.setenv("CAML_SEG_DATA", str(tmp_path / "data"))
     out, report = tmp_path / "runs", tmp_path / "results.md"
     args = ["experiment", "--worlds", "indoor", "--seeds", "0", "--only", "fcn", "--extras", "", "--frames", "2",
-            "--sequences", "2", "--gen-size", "64", "--data-seed", "7", "--pretrain-sequences", "1",
+            "--sequences", "2", "--test-sequences", "0", "--gen-size", "64", "--data-seed", "7", "--pretrain-sequences", "1",
             "--pretrain-epochs", "1", "--out", str(out), "--results", str(report), "--quiet",
             "size=64", "batch_size=4", "progress=false"]
     assert main([*args, "epochs=1"]) == 0
