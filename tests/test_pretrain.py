@@ -65,9 +65,10 @@ def test_views_are_every_labelled_image_of_each_robot(drone_labelled_dataset, ti
 
 def test_pretrained_trunks_load_into_every_encoder_of_their_modality(drone_labelled_dataset, tmp_path):
     rgb, depth = tmp_path / "rgb.pt", tmp_path / "depth.pt"
-    for modality, path in (("rgb", rgb), ("depth", depth)):
+    # the RGB trunk is checked to learn (3 epochs); of the depth trunk only its file and loading are
+    for modality, path, epochs in (("rgb", rgb, 3), ("depth", depth, 1)):
         assert main(["pretrain", "--data", str(drone_labelled_dataset), "--out", str(path), "--modality", modality,
-                     "--size", "64", "--epochs", "3", "--batch-size", "8", "--quiet"]) == 0
+                     "--size", "64", "--epochs", str(epochs), "--batch-size", "8", "--quiet"]) == 0
     record = json.loads((tmp_path / "rgb.pt.json").read_text())
     assert record["images"] == 48 and record["views"] == ["ground", "aerial"]
     # what the experiment's stand-in compares to reuse a file (protocol.pretrain_stand_in)
