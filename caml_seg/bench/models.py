@@ -64,8 +64,8 @@ def bench_model(variant: str, stage: str = "student", codec: dict | None = None)
     """A new model of ``variant``'s ``stage`` as the bench measures it (random weights; a student
     with ``codec``): a copy of the one built the first time in this process. A bench times each
     model in up to six settings (the main row, fp32 and amp, training and evaluation), and building
-    smp's encoders again costs 0.2–0.8 s a model on a CPU, copying one a tenth of that. The models
-    are kept until :func:`run_bench` returns."""
+    smp's encoders again costs 0.2–0.8 s a model on a CPU, copying one a tenth of that.
+    :func:`run_bench` lets go of the built models when it returns."""
     kw = codec_args(variant, codec) if stage == "student" else {}
     return copy.deepcopy(_built(variant, stage, tuple(sorted(kw.items()))))
 
