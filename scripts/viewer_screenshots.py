@@ -166,6 +166,11 @@ class Viewer:
         self.page.on("response", lambda r: self.responses.append((r.url, r.status)))
         # no console listener: the viewer logs to the console all the time, and each message passed
         # to Python cost about 9 s of CPU a page (the browser test: 79 s of CPU with it, 61 without)
+        # and its debug lines dropped in the page: the viewer logs its shader compiler at debug level
+        # (about 20,000 lines in its first 20 s), each one serialized for the DevTools protocol that
+        # drives the page; without them a page held its 3 frames after 8 s instead of 23 and cost
+        # the browser 17 s of CPU instead of 45. Warnings and errors still reach the console.
+        self.page.add_init_script("console.debug = () => {};")
         self.page.goto(url)
         # index.html sets window._handle once the WASM app has started
         self.page.wait_for_function("() => window._handle !== undefined", timeout=start_timeout * 1000,
