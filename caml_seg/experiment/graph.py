@@ -57,8 +57,10 @@ class InProcess:
         pass
 
 
-#: what the fork server imports once, so that each job's process starts with them loaded
-PRELOAD = ["__main__", "torch", "caml_seg.experiment.graph", "caml_seg.training.train", "caml_seg.training.evaluate"]
+#: what the fork server imports once, so that each job's process starts with them loaded (smp's
+#: encoders bring timm, torchvision and torch._dynamo: about 3 s a job when each imported them)
+PRELOAD = ["__main__", "torch", "segmentation_models_pytorch.encoders", "caml_seg.experiment.graph",
+           "caml_seg.training.train", "caml_seg.training.evaluate"]
 
 
 def _start_method():
