@@ -15,13 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import tiny_encoder  # noqa: F401 - registers encoder=tiny (tests only) in smp's encoder registry
-import torch
-
-# torchvision pulls in triton, which links its own LLVM. If MuJoCo's Mesa renderer (llvmpipe, also
-# LLVM) is loaded first in a process, importing triton afterwards segfaults; loaded in this order
-# both work. test_sim_worlds renders in the pytest process, so import torchvision before any test.
-import torchvision  # noqa: F401
 
 from caml_seg.data import DatasetWriter, depth_to_mm
 
@@ -98,6 +91,19 @@ def toy_world(root, frames: int = 8, sequences: int = 3, size: int = 64, seed: i
 WORKER = os.environ.get("PYTEST_XDIST_WORKER")
 if WORKER:  # and one thread for the commands the tests start, so that two workers do not oversubscribe two cores
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def pytest_configure(config):
+    """In every process that runs tests, before any test module: encoder=tiny registered, and
+    torchvision imported. torchvision pulls in triton, which links its own LLVM: if MuJoCo's Mesa
+    renderer (llvmpipe, also LLVM) is loaded first in a process, importing triton afterwards
+    segfaults; loaded in this order both work (test_sim_worlds renders in the pytest process).
+    pytest-xdist's controller runs no test: it skips them (smp, timm, torchvision and torch were
+    5–7 s of CPU there, before it started the workers)."""
+    controller = not hasattr(config, "workerinput") and config.getoption("numprocesses", None) not in (None, 0)
+    if not controller:
+        import tiny_encoder  # noqa: F401 - registers encoder=tiny (tests only) in smp's encoder registry
+        import torchvision  # noqa: F401
 
 
 def built_once(tmp_path_factory, name: str, build) -> Path:
@@ -181,6 +187,8 @@ def pytest_collection_modifyitems(items):
 
 @pytest.fixture(autouse=True, scope="session")
 def _torch_threads():
+    import torch
+
     # one thread a worker under pytest-xdist (one worker a core), else both cores
     torch.set_num_threads(1 if WORKER else 2)
 
