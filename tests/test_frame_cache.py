@@ -1,5 +1,6 @@
 """The in-memory frame cache: what training reads from memory equals what it would decode from the
-PNGs, the budget is a hard bound, and a run that does not fit falls back to decoding per epoch."""
+PNGs, the budget is a hard bound, and a run that does not fit falls back to decoding per epoch;
+loaders fork workers only where they can read ahead."""
 
 from __future__ import annotations
 
@@ -68,3 +69,27 @@ def test_training_with_and_without_the_cache_gives_the_same_weights(tiny_dataset
     ea = json.loads((tmp_path / "mem" / "eval.json").read_text())
     eb = json.loads((tmp_path / "png" / "eval.json").read_text())
     assert ea["miou"] == eb["miou"]
+
+
+def test_a_loader_forks_workers_only_where_they_can_read_ahead(tiny_dataset):
+    """Workers read the batches after the one this process waits for: none for a cached dataset
+    (it is in memory) or for a single batch (this process reads it in the same time)."""
+    from caml_seg.data.loaders import cache_into_memory, make_loader
+
+    cpu = torch.device("cpu")
+    plain = SegmentationDataset(tiny_dataset, sequences=["seq_000"], size=32, roles=("ground",), modalities=("rgb",))
+    assert len(plain) == 8
+    for shuffle in (False, True):
+        one = make_loader(plain, 8, shuffle, cpu, workers=2, seed=0)
+        two = make_loader(plain, 4, shuffle, cpu, workers=2, seed=0)
+        assert (len(one), one.num_workers) == (1, 0) and (len(two), two.num_workers) == (2, 2)
+    sharded = make_loader(plain, 4, False, cpu, workers=2, shard=(1, 2))  # this process: 1 of the 2 batches
+    assert (len(sharded), sharded.num_workers) == (1, 0)
+    cache = FrameCache(2**30)
+    cached = SegmentationDataset(tiny_dataset, sequences=["seq_000"], size=32, roles=("ground",), modalities=("rgb",),
+                                 cache=cache)
+    assert cache_into_memory(cache, [cached], threads=1)
+    assert make_loader(cached, 4, False, cpu, workers=2).num_workers == 0
+    # what a worker reads is what this process reads
+    a, b = next(iter(make_loader(plain, 4, False, cpu, workers=1))), next(iter(make_loader(plain, 4, False, cpu, workers=0)))
+    assert torch.equal(a["inputs"]["ground"]["rgb"], b["inputs"]["ground"]["rgb"]) and torch.equal(a["label"], b["label"])

@@ -34,6 +34,15 @@ def make_loader(ds, batch_size: int, shuffle: bool, device, *, workers: int, see
     # a dataset already decoded into its FrameCache is served from memory by the training
     # process itself: a worker would only add a copy through shared memory and take a core
     workers = 0 if getattr(ds, "cached", False) else workers
+    if shuffle:
+        sampler = DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=True, seed=seed * 1000)
+        drop_last = len(sampler) > batch
+        n_batches = len(sampler) // batch if drop_last else -(-len(sampler) // batch)
+    else:
+        batches = list(BatchSampler(SequentialSampler(ds), batch, drop_last=False))[rank::world]
+        n_batches = len(batches)
+    if n_batches <= 1:  # (a small evaluation set) a worker would read it while this process waits
+        workers = 0
     common = dict(
         num_workers=workers,
         collate_fn=collate,
@@ -45,9 +54,7 @@ def make_loader(ds, batch_size: int, shuffle: bool, device, *, workers: int, see
         generator=torch.Generator().manual_seed(seed) if workers > 0 and seed is not None else None,
     )
     if shuffle:
-        sampler = DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=True, seed=seed * 1000)
-        return DataLoader(ds, batch_size=batch, sampler=sampler, drop_last=len(sampler) > batch, **common)
-    batches = list(BatchSampler(SequentialSampler(ds), batch, drop_last=False))[rank::world]
+        return DataLoader(ds, batch_size=batch, sampler=sampler, drop_last=drop_last, **common)
     return DataLoader(ds, batch_sampler=batches, **common)
 
 
