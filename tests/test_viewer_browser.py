@@ -249,7 +249,9 @@ def check_served(browser, args, ds: Path, models: list[str], tmp_path: Path, nam
         for r in roles:
             expected[f"world/{r}/camera"] = expected[f"world/{r}/camera/image"] = frames
             expected[f"world/{r}/points/rgb"] = frames
-        held = viewer.wait_for_rows(expected)
+        # polled every 0.5 s (the viewer keeps drawing while the test waits: at 2 s the test took 32 s
+        # and 48 s of the machine's CPU, at 0.5 s 25 s and 42 s)
+        held = viewer.wait_for_rows(expected, interval=0.5)
         got = {k: held.get(k, 0) for k in expected}
         assert got == expected
         # it came from the command's gRPC server on this machine
@@ -264,7 +266,7 @@ def check_served(browser, args, ds: Path, models: list[str], tmp_path: Path, nam
             return looks_drawn(stats)
 
         try:
-            img = viewer.settle(ready, timeout=240)
+            img = viewer.settle(ready, timeout=240, interval=0.5)
         finally:
             Image.fromarray(viewer.screenshot()).save(tmp_path / f"{name}.png")  # kept when the test fails
         assert looks_drawn(stats), stats
