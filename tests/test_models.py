@@ -49,16 +49,18 @@ def test_resnet18_trunk_is_stride_32_with_torchvision_size():
 
 @pytest.mark.parametrize("encoder", ["resnet34", "mobilenet_v2"])
 def test_another_smp_encoder_builds_trains_and_round_trips(encoder, tmp_path):
+    # an RGB-D teacher: the encoder for three channels and for depth's one (two trunks; CAML's four
+    # are the same two twice, at twice the cost and a 340 MB checkpoint with ResNet-34)
     torch.manual_seed(0)
-    model = build_model("caml", "teacher", 5, decoder="fcn4s", encoder=encoder)
-    assert model.build_args["encoder"] == encoder
+    model = build_model("aml", "teacher", 5, decoder="fcn4s", encoder=encoder)
+    assert model.build_args["encoder"] == encoder and sorted(model.encoders) == ["ground_depth", "ground_rgb"]
     c5 = model.encoders["ground_rgb"].out_channels[-1]
     assert model.decoder.block[0].in_channels == c5 == {"resnet34": 512, "mobilenet_v2": 1280}[encoder]
     inputs, present = batch(b=2, size=64)
     out = model(inputs, present)
     assert out.shape == (2, 5, 64, 64)
     out.square().mean().backward()
-    for name in ("ground_rgb", "aerial_depth"):
+    for name in ("ground_rgb", "ground_depth"):
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.encoders[name].parameters()), name
     save_checkpoint({"build": model.build_args, "inputs": [list(x) for x in model.inputs], "classes": [],
                      "size": 64, "state_dict": model.state_dict()}, tmp_path / "m.pt")
