@@ -8,10 +8,7 @@ test that reached for the network fails at once instead of downloading or waitin
 from __future__ import annotations
 
 import json
-import os
 import socket
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -35,6 +32,10 @@ def offline(monkeypatch):
         monkeypatch.setenv(var, proxy)
     for var in ("no_proxy", "NO_PROXY"):
         monkeypatch.delenv(var, raising=False)
+    # urllib's default opener reads the proxies when it is first built: build it again, under these
+    import urllib.request
+
+    monkeypatch.setattr(urllib.request, "_opener", None)
     yield proxy
     sock.close()
 
@@ -115,18 +116,16 @@ def test_a_damaged_cached_file_is_named(torch_home):
 
 
 def test_offline_without_the_cached_file_train_exits_2_naming_the_file_and_its_folder(torch_home, tmp_path,
-                                                                                      tiny_dataset):
+                                                                                      tiny_dataset, capsys):
     run = tmp_path / "run"
-    env = dict(os.environ)  # TORCH_HOME and the refusing proxy
-    r = subprocess.run([sys.executable, "-m", "caml_seg", "train", "--variant", "caml", "--data", str(tiny_dataset),
-                        "--out", str(run), "encoder_weights=imagenet"],
-                       capture_output=True, text=True, env=env, timeout=120)
-    assert r.returncode == 2, r.stderr
-    assert "Traceback" not in r.stderr
+    assert main(["train", "--variant", "caml", "--data", str(tiny_dataset), "--out", str(run),
+                 "encoder_weights=imagenet"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
     folder = torch_home / "hub" / "checkpoints"
-    assert f"{folder / CACHE_NAME}: not there" in r.stderr
-    assert f"Put the file {CACHE_NAME} in the folder {folder}:" in r.stderr
-    assert "Connection refused" in r.stderr  # the download was tried, through the refusing proxy
+    assert f"{folder / CACHE_NAME}: not there" in err
+    assert f"Put the file {CACHE_NAME} in the folder {folder}:" in err
+    assert "Connection refused" in err  # the download was tried, through the refusing proxy
     assert not run.exists()  # nothing was started
     assert not folder.exists() or not any(folder.iterdir())  # no partial download left behind
 
